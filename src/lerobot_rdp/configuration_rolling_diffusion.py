@@ -1,0 +1,233 @@
+"""Configuration of the Rolling Diffusion Policy.
+
+Fields that mean what a `DiffusionConfig` field means carry its name (`n_obs_steps`, `horizon`,
+`vision_backbone`, `crop_shape`, `prediction_type`, `clip_sample`, `optimizer_lr`, ...), so a LeRobot
+user's habits carry over. The RDP-specific knobs are `num_inference_steps` (S, network evaluations per
+action), `num_init_steps` (K_init), `p_init` and `noise_schedule`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamConfig, DiffuserSchedulerConfig
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+from .rolling_scheduler import NOISE_SCHEDULES, PREDICTION_TYPES
+
+LOSS_WEIGHTINGS = ("none", "min_snr")
+NONFINITE_POLICIES = ("raise", "hold")
+
+
+@PreTrainedConfig.register_subclass("rolling_diffusion")
+@dataclass
+class RollingDiffusionConfig(PreTrainedConfig):
+    """Rolling Diffusion Policy (RDP) configuration.
+
+    Defaults follow Diffusion Policy's Push-T recipe (horizon 16, 2 observation steps, 84x84 crop,
+    ResNet18 from scratch with GroupNorm, lr 1e-4) with a small transformer denoiser.
+
+    Args:
+        horizon: the window size ``W``: how many future actions are kept, each at its own noise level.
+        n_action_steps: actions returned by one ``predict_action_chunk`` call (it rolls the window that
+            many times). ``select_action`` always returns exactly one action per call.
+        num_inference_steps: ``S``, rolling steps (network evaluations) per emitted action.
+        num_init_steps: ``K_init``, network evaluations that turn pure noise into a rolling window on the
+            first call after ``reset()``.
+        p_init: fraction of training samples drawn from the init reparametrisation (paper eq. 8) instead
+            of the rolling one (eq. 7).
+        noise_schedule: ``"cosine"`` or ``"squaredcos_cap_v2"`` (Diffusion Policy's DDPM schedule over
+            ``num_train_timesteps`` steps, mapped onto [0, 1]).
+        loss_weighting: ``"none"`` (plain per-token MSE) or ``"min_snr"`` (weight ``min(SNR, 5)``
+            expressed for the chosen prediction target).
+        on_nonfinite_observation: ``"raise"`` refuses NaN/inf observations; ``"hold"`` repeats the last
+            action it returned for the affected environments and leaves the window untouched.
+    """
+
+    # Inputs / output structure.
+    n_obs_steps: int = 2
+    horizon: int = 16
+    n_action_steps: int = 8
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ENV": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+    # The window is padded (and the loss masked) past an episode's end, so no frame needs dropping.
+    drop_n_last_frames: int = 0
+
+    # Vision backbone (the same fields as DiffusionConfig; LeRobot's DiffusionRgbEncoder reads them).
+    vision_backbone: str = "resnet18"
+    resize_shape: tuple[int, int] | None = None
+    crop_ratio: float = 1.0
+    crop_shape: tuple[int, int] | None = (84, 84)
+    crop_is_random: bool = True
+    pretrained_backbone_weights: str | None = None
+    use_group_norm: bool = True
+    spatial_softmax_num_keypoints: int = 32
+    use_separate_rgb_encoder_per_camera: bool = False
+
+    # Transformer denoiser over the W action tokens, the observation frames as prefix tokens.
+    dim_model: int = 128
+    n_heads: int = 4
+    n_layers: int = 4
+    dim_feedforward: int = 512
+    dropout: float = 0.0
+    diffusion_step_embed_dim: int = 128
+
+    # Rolling diffusion.
+    noise_schedule: str = "cosine"
+    num_train_timesteps: int = 100
+    prediction_type: str = "sample"
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+    num_inference_steps: int = 1
+    num_init_steps: int = 16
+    p_init: float = 0.1
+    loss_weighting: str = "none"
+    do_mask_loss_for_padding: bool = True
+
+    # Inference safety.
+    on_nonfinite_observation: str = "raise"
+
+    # Training presets.
+    optimizer_lr: float = 1e-4
+    optimizer_betas: tuple[float, float] = (0.95, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-6
+    scheduler_name: str = "cosine"
+    scheduler_warmup_steps: int = 500
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._check_positive(
+            "n_obs_steps", "horizon", "n_action_steps", "dim_model", "n_heads", "n_layers",
+            "dim_feedforward", "diffusion_step_embed_dim", "num_train_timesteps",
+        )
+        if self.num_inference_steps < 1:
+            raise ValueError(
+                f"`num_inference_steps` (S, network evaluations per action) must be >= 1, got "
+                f"{self.num_inference_steps}. Use 1 for the paper's one-evaluation-per-action setting."
+            )
+        if self.num_init_steps < 1:
+            raise ValueError(
+                f"`num_init_steps` (K_init) must be >= 1, got {self.num_init_steps}. "
+                f"A value near `horizon` ({self.horizon}) is a good start."
+            )
+        if self.n_action_steps > self.horizon:
+            raise ValueError(
+                f"`n_action_steps` ({self.n_action_steps}) cannot exceed the window `horizon` "
+                f"({self.horizon}): raise `horizon` or lower `n_action_steps`."
+            )
+        if not 0.0 <= self.p_init <= 1.0:
+            raise ValueError(f"`p_init` is a probability and must lie in [0, 1], got {self.p_init}.")
+        if self.dim_model % self.n_heads != 0:
+            raise ValueError(
+                f"`dim_model` ({self.dim_model}) must be divisible by `n_heads` ({self.n_heads})."
+            )
+        self._check_choice("noise_schedule", NOISE_SCHEDULES)
+        self._check_choice("prediction_type", PREDICTION_TYPES)
+        self._check_choice("loss_weighting", LOSS_WEIGHTINGS)
+        self._check_choice("on_nonfinite_observation", NONFINITE_POLICIES)
+        if self.noise_schedule == "cosine" and self.prediction_type == "epsilon":
+            raise ValueError(
+                "prediction_type='epsilon' cannot recover the clean action at tau = 1 under the 'cosine' "
+                "noise_schedule (alpha(1) = 0). Use prediction_type='sample' or 'v_prediction', or "
+                "noise_schedule='squaredcos_cap_v2'."
+            )
+        if not self.vision_backbone.startswith("resnet"):
+            raise ValueError(f"`vision_backbone` must be a torchvision ResNet, got {self.vision_backbone!r}.")
+        if self.use_group_norm and self.pretrained_backbone_weights:
+            raise ValueError(
+                "`use_group_norm=true` would replace the BatchNorm layers of the pretrained "
+                f"{self.pretrained_backbone_weights!r} weights. Set `use_group_norm=false` with pretrained "
+                "weights, or `pretrained_backbone_weights=null` to train from scratch."
+            )
+        if not 0 < self.crop_ratio <= 1.0:
+            raise ValueError(f"`crop_ratio` must be in (0, 1], got {self.crop_ratio}.")
+        if self.resize_shape is not None:
+            self.crop_shape = (
+                (int(self.resize_shape[0] * self.crop_ratio), int(self.resize_shape[1] * self.crop_ratio))
+                if self.crop_ratio < 1.0
+                else None
+            )
+        if self.crop_shape is not None and min(self.crop_shape) <= 0:
+            raise ValueError(f"`crop_shape` must have positive dimensions, got {self.crop_shape}.")
+
+    def _check_positive(self, *names: str) -> None:
+        for name in names:
+            if getattr(self, name) < 1:
+                raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
+
+    def _check_choice(self, name: str, choices: tuple[str, ...]) -> None:
+        if getattr(self, name) not in choices:
+            raise ValueError(f"`{name}` must be one of {choices}, got {getattr(self, name)!r}.")
+
+    # --------------------------------------------------------------------------------- LeRobot API
+    def get_optimizer_preset(self) -> AdamConfig:
+        return AdamConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+        )
+
+    def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
+        return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
+
+    def validate_features(self) -> None:
+        """Refuse feature sets the policy can't use, saying what to change."""
+        action = self.action_feature
+        if action is None:
+            raise ValueError(
+                f"RDP needs an '{ACTION}' output feature; got output features "
+                f"{list(self.output_features or {})}. Train on a dataset with an '{ACTION}' column."
+            )
+        if len(action.shape) != 1:
+            raise ValueError(f"'{ACTION}' must be a flat vector, got shape {tuple(action.shape)}.")
+        for key, ft in (self.input_features or {}).items():
+            if ft.type is FeatureType.STATE and key != OBS_STATE:
+                raise ValueError(
+                    f"Unsupported state feature '{key}': RDP reads the robot state from '{OBS_STATE}' only. "
+                    f"Rename it with `--rename_map` or drop it from the input features."
+                )
+            if ft.type not in (FeatureType.STATE, FeatureType.ENV, FeatureType.VISUAL):
+                raise ValueError(f"Unsupported input feature '{key}' of type {ft.type}.")
+        if self.robot_state_feature is None and self.env_state_feature is None and not self.image_features:
+            raise ValueError(
+                f"RDP needs at least one observation: '{OBS_STATE}', '{OBS_ENV_STATE}' or an image "
+                f"('observation.image*'). Got input features {list(self.input_features or {})}."
+            )
+        for key, ft in self.image_features.items():
+            if len(ft.shape) != 3 or ft.shape[0] != 3:
+                raise ValueError(
+                    f"Image feature '{key}' must be channel-first RGB (3, H, W), got shape {tuple(ft.shape)}."
+                )
+            if self.resize_shape is None and self.crop_shape is not None and (
+                self.crop_shape[0] > ft.shape[1] or self.crop_shape[1] > ft.shape[2]
+            ):
+                raise ValueError(
+                    f"`crop_shape` {tuple(self.crop_shape)} does not fit inside '{key}' of shape "
+                    f"{tuple(ft.shape)}: lower `crop_shape` or set `resize_shape`."
+                )
+        shapes = {tuple(ft.shape) for ft in self.image_features.values()}
+        if len(shapes) > 1:
+            raise ValueError(f"All images must share one shape, got {sorted(shapes)}.")
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        """The window starts at the current step: ``a_t ... a_{t+W-1}``."""
+        return list(range(self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

@@ -1,0 +1,56 @@
+"""Transformer denoiser that takes one diffusion time per action token.
+
+LeRobot's `DiffusionConditionalUnet1d` conditions on one scalar timestep per sample through global
+FiLM, so it cannot express a window whose tokens sit at different noise levels. Here each action token
+gets its own time embedding, and the observation frames enter as prefix tokens of the same sequence.
+"""
+
+from __future__ import annotations
+
+import torch
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
+from torch import Tensor, nn
+
+
+class RollingTransformerDenoiser(nn.Module):
+    """Maps a noisy window ``(B, W, A)``, its times ``(B, W)`` and observation features
+    ``(B, n_obs, F)`` to the prediction target ``(B, W, A)``."""
+
+    def __init__(
+        self,
+        action_dim: int,
+        cond_dim: int,
+        n_obs_steps: int,
+        horizon: int,
+        dim_model: int = 128,
+        n_heads: int = 4,
+        n_layers: int = 4,
+        dim_feedforward: int = 512,
+        dropout: float = 0.0,
+        time_embed_dim: int = 128,
+        time_scale: float = 1000.0,
+    ) -> None:
+        super().__init__()
+        self.time_scale = time_scale
+        self.action_in = nn.Linear(action_dim, dim_model)
+        self.cond_in = nn.Linear(cond_dim, dim_model)
+        self.time_embed = nn.Sequential(
+            DiffusionSinusoidalPosEmb(time_embed_dim),
+            nn.Linear(time_embed_dim, dim_model * 2),
+            nn.Mish(),
+            nn.Linear(dim_model * 2, dim_model),
+        )
+        self.pos_embed = nn.Parameter(torch.randn(1, n_obs_steps + horizon, dim_model) * 0.02)
+        layer = nn.TransformerEncoderLayer(
+            dim_model, n_heads, dim_feedforward, dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+        self.norm_out = nn.LayerNorm(dim_model)
+        self.head = nn.Linear(dim_model, action_dim)
+        self.n_obs_steps = n_obs_steps
+
+    def forward(self, sample: Tensor, tau: Tensor, cond: Tensor) -> Tensor:
+        tokens = self.action_in(sample) + self.time_embed(tau * self.time_scale)
+        x = torch.cat([self.cond_in(cond), tokens], dim=1) + self.pos_embed
+        x = self.encoder(x)
+        return self.head(self.norm_out(x[:, self.n_obs_steps :]))

@@ -1,0 +1,196 @@
+"""Rolling diffusion scheduler: per-token noise levels over a sliding window of actions.
+
+Standalone on purpose (imports torch only), in the spirit of diffusers' schedulers, so it can be
+reused outside LeRobot. Every token ``w`` of a window of ``W`` actions carries its own diffusion time
+``tau_w`` in [0, 1] (0 = clean, 1 = pure noise). Two reparametrisations of one global time ``t``:
+
+* rolling (paper eq. 7): ``tau_w = (w + t) / W``
+* init (paper eq. 8):    ``tau_w = clip(w / W + t, 0, 1)``
+
+Both end at ``t = 0`` in ``[0, 1/W, ..., (W-1)/W]``; rolling starts at ``t = 1`` in
+``[1/W, ..., 1]``, init at ``t = 1`` in pure noise. After a rolling sweep ``a_0`` is clean; dropping
+it and appending fresh noise (``shift``) puts the window back at rolling ``t = 1``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+NOISE_SCHEDULES = ("cosine", "squaredcos_cap_v2")
+PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
+
+
+@dataclass
+class RollingStepOutput:
+    """Result of one per-token DDIM step."""
+
+    prev_sample: Tensor  # the window at ``tau_to``
+    pred_original_sample: Tensor  # the (clipped) clean-window estimate
+
+
+class RollingDiffusionScheduler:
+    """Per-token noising and deterministic (DDIM, eta = 0) denoising of a rolling action window.
+
+    Args:
+        window_size: number of action tokens ``W`` in the window.
+        noise_schedule: ``"cosine"`` (``alpha = cos(pi tau / 2)``, so ``alpha(1) = 0``) or
+            ``"squaredcos_cap_v2"`` (Diffusion Policy's discrete DDPM schedule over
+            ``num_train_timesteps`` steps, interpolated onto [0, 1]; ``alpha(1) > 0``).
+        prediction_type: what the denoiser predicts: ``"epsilon"``, ``"sample"`` or ``"v_prediction"``.
+        clip_sample: clip the clean-window estimate to ``[-clip_sample_range, clip_sample_range]``.
+        num_inference_steps: rolling steps per emitted action (``S``, network evaluations per action).
+        num_init_steps: steps of the init phase that turns pure noise into a rolling window (``K_init``).
+    """
+
+    def __init__(
+        self,
+        window_size: int,
+        noise_schedule: str = "cosine",
+        prediction_type: str = "sample",
+        clip_sample: bool = True,
+        clip_sample_range: float = 1.0,
+        num_inference_steps: int = 1,
+        num_init_steps: int = 16,
+        num_train_timesteps: int = 100,
+    ) -> None:
+        if window_size < 1:
+            raise ValueError(f"window_size must be >= 1, got {window_size}.")
+        if noise_schedule not in NOISE_SCHEDULES:
+            raise ValueError(f"noise_schedule must be one of {NOISE_SCHEDULES}, got {noise_schedule!r}.")
+        if prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}.")
+        if noise_schedule == "cosine" and prediction_type == "epsilon":
+            raise ValueError(
+                "prediction_type='epsilon' cannot recover the clean action at tau = 1 under the 'cosine' "
+                "schedule (alpha(1) = 0). Use prediction_type='sample' or 'v_prediction', or "
+                "noise_schedule='squaredcos_cap_v2'."
+            )
+        self.window_size = window_size
+        self.noise_schedule = noise_schedule
+        self.prediction_type = prediction_type
+        self.clip_sample = clip_sample
+        self.clip_sample_range = clip_sample_range
+        self.num_train_timesteps = num_train_timesteps
+        self._alphas_cumprod = self._ddpm_alphas_cumprod(num_train_timesteps)
+        self.set_timesteps(num_inference_steps, num_init_steps)
+
+    # ----------------------------------------------------------------------------------------- times
+    def set_timesteps(self, num_inference_steps: int, num_init_steps: int) -> None:
+        """Fix the per-token time vectors of the init and rolling phases once, as diffusers does."""
+        if num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps (S) must be >= 1, got {num_inference_steps}.")
+        if num_init_steps < 1:
+            raise ValueError(f"num_init_steps (K_init) must be >= 1, got {num_init_steps}.")
+        self.num_inference_steps = num_inference_steps
+        self.num_init_steps = num_init_steps
+        # (steps + 1, W): row k is the window's times at global time t_k = 1 - k / steps.
+        self.rolling_schedule = self.rolling_times(torch.linspace(1.0, 0.0, num_inference_steps + 1))
+        self.init_schedule = self.init_times(torch.linspace(1.0, 0.0, num_init_steps + 1))
+        # Pin the ends exactly: linspace and float division must not leave 1e-8 of noise on a_0.
+        self.rolling_schedule[-1] = self.rolling_times(torch.zeros(()))
+        self.init_schedule[-1] = self.rolling_schedule[-1]
+
+    def rolling_times(self, t: Tensor) -> Tensor:
+        """Paper eq. 7: ``tau_w = (w + t) / W``; ``t`` of any shape, output ``t.shape + (W,)``."""
+        w = torch.arange(self.window_size, dtype=torch.float32, device=t.device)
+        return (w + t.float().unsqueeze(-1)) / self.window_size
+
+    def init_times(self, t: Tensor) -> Tensor:
+        """Paper eq. 8: ``tau_w = clip(w / W + t, 0, 1)``."""
+        w = torch.arange(self.window_size, dtype=torch.float32, device=t.device)
+        return (w / self.window_size + t.float().unsqueeze(-1)).clamp(0.0, 1.0)
+
+    def sample_training_times(
+        self, batch_size: int, p_init: float, device: torch.device | str = "cpu", generator=None
+    ) -> Tensor:
+        """Draw ``t ~ U(0, 1)`` and, with probability ``p_init``, use the init reparametrisation."""
+        t = torch.rand(batch_size, device=device, generator=generator)
+        use_init = torch.rand(batch_size, device=device, generator=generator) < p_init
+        return torch.where(use_init.unsqueeze(-1), self.init_times(t), self.rolling_times(t))
+
+    # ------------------------------------------------------------------------------------ noise level
+    @staticmethod
+    def _ddpm_alphas_cumprod(num_train_timesteps: int) -> Tensor:
+        """Diffusion Policy's ``squaredcos_cap_v2`` betas (as diffusers builds them), cumulated."""
+
+        def alpha_bar(step: float) -> float:
+            return math.cos((step + 0.008) / 1.008 * math.pi / 2) ** 2
+
+        betas = [
+            min(1 - alpha_bar((i + 1) / num_train_timesteps) / alpha_bar(i / num_train_timesteps), 0.999)
+            for i in range(num_train_timesteps)
+        ]
+        cumprod = torch.cumprod(1.0 - torch.tensor(betas, dtype=torch.float64), 0)
+        return torch.cat([torch.ones(1, dtype=torch.float64), cumprod]).float()  # index 0: clean
+
+    def alpha_sigma(self, tau: Tensor) -> tuple[Tensor, Tensor]:
+        """Signal and noise scales at per-token time ``tau`` (``alpha^2 + sigma^2 = 1``)."""
+        if self.noise_schedule == "cosine":
+            alpha, sigma = torch.cos(tau * (math.pi / 2)), torch.sin(tau * (math.pi / 2))
+            # cos(pi/2) is 4e-8 in float32, not 0: pin the ends so tau = 0 and 1 are exact.
+            alpha = torch.where(tau >= 1.0, torch.zeros_like(alpha), alpha)
+            sigma = torch.where(tau <= 0.0, torch.zeros_like(sigma), sigma)
+            return alpha, sigma
+        table = self._alphas_cumprod.to(tau.device)
+        pos = tau.clamp(0.0, 1.0) * self.num_train_timesteps
+        lo = pos.floor().long().clamp(max=self.num_train_timesteps - 1)
+        frac = pos - lo
+        abar = table[lo] * (1 - frac) + table[lo + 1] * frac
+        return abar.sqrt(), (1 - abar).clamp(min=0.0).sqrt()
+
+    def add_noise(self, original_samples: Tensor, noise: Tensor, tau: Tensor) -> Tensor:
+        """Noise each token of ``(B, W, A)`` samples at its own time ``tau`` of shape ``(B, W)``."""
+        alpha, sigma = self.alpha_sigma(tau)
+        return alpha.unsqueeze(-1) * original_samples + sigma.unsqueeze(-1) * noise
+
+    def get_target(self, original_samples: Tensor, noise: Tensor, tau: Tensor) -> Tensor:
+        """The training target for this scheduler's ``prediction_type``."""
+        if self.prediction_type == "sample":
+            return original_samples
+        if self.prediction_type == "epsilon":
+            return noise
+        alpha, sigma = self.alpha_sigma(tau)
+        return alpha.unsqueeze(-1) * noise - sigma.unsqueeze(-1) * original_samples
+
+    # -------------------------------------------------------------------------------------- sampling
+    def predict_original(self, model_output: Tensor, sample: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
+        """Clean-window and noise estimates ``(x0_hat, eps_hat)`` from the denoiser's output."""
+        alpha, sigma = (s.unsqueeze(-1) for s in self.alpha_sigma(tau))
+        if self.prediction_type == "epsilon":
+            eps = model_output
+            x0 = (sample - sigma * eps) / alpha
+        elif self.prediction_type == "v_prediction":
+            x0 = alpha * sample - sigma * model_output
+            eps = sigma * sample + alpha * model_output
+        else:
+            x0 = model_output
+            # Where sigma = 0 the token is clean and no step moves it, so eps is never used there.
+            eps = torch.where(sigma > 0, (sample - alpha * x0) / sigma.clamp(min=1e-12), torch.zeros_like(x0))
+        if self.clip_sample:
+            x0 = x0.clamp(-self.clip_sample_range, self.clip_sample_range)
+        return x0, eps
+
+    def step(self, model_output: Tensor, tau_from: Tensor, tau_to: Tensor, sample: Tensor) -> RollingStepOutput:
+        """Move every token from ``tau_from`` to ``tau_to`` (both broadcastable to ``(B, W)``).
+
+        Tokens whose time does not change (the clean and the pure-noise parts of the factorisation)
+        are returned unchanged, bit for bit.
+        """
+        tau_from = tau_from.to(sample.device).expand(sample.shape[:-1])
+        tau_to = tau_to.to(sample.device).expand(sample.shape[:-1])
+        x0, eps = self.predict_original(model_output, sample, tau_from)
+        alpha_to, sigma_to = (s.unsqueeze(-1) for s in self.alpha_sigma(tau_to))
+        moved = alpha_to * x0 + sigma_to * eps
+        prev = torch.where((tau_to < tau_from).unsqueeze(-1), moved, sample)
+        return RollingStepOutput(prev_sample=prev, pred_original_sample=x0)
+
+    def shift(self, window: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
+        """Pop the clean first action and append ``noise`` (``(B, A)``) at tau = 1.
+
+        Returns ``(action, new_window)``.
+        """
+        return window[:, 0], torch.cat([window[:, 1:], noise.unsqueeze(1)], dim=1)
