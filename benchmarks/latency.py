@@ -1,0 +1,296 @@
+"""Per-call latency of Rolling Diffusion Policy (RDP) vs LeRobot's DiffusionPolicy (DP) on CPU.
+
+Run (from the repository root, in the project's venv)::
+
+    python benchmarks/latency.py [--settings image keypoints] [--calls 400] [--threads 2] \
+        [--dp-ddpm-chunks 3] [--out-dir benchmarks/results]
+
+Settings: "image" (Push-T image: observation.image (3, 96, 96) + observation.state (2,)) and
+"keypoints" (observation.state (2,) + observation.environment_state (16,)); action (2,) in both.
+Policies, all with the same observation encoder (ResNet18 from scratch, GroupNorm, 84x84 centre crop in
+eval, 32 spatial-softmax keypoints) and horizon 16 / n_action_steps 8 / n_obs_steps 2:
+RDP (default config, S = 1 evaluation per action, K_init = 16), DP DDIM-10 and DP DDPM-100 at Push-T
+size (down_dims (512, 1024, 2048)), and DP DDIM-10 with down_dims shrunk until its U-Net has about as
+many parameters as RDP's denoiser ("matched").
+
+Measured per policy: network evaluations (NFE) per action, counted by a forward hook on the denoiser
+(RDP: ``policy.denoiser``; DP: ``policy.diffusion.unet``); ``select_action`` latency p50 / p99 / max
+over the steady-state calls; mean compute per action; the first call after ``reset()`` (RDP's one-off
+init phase) separately; parameter counts. Protocol: random weights (seeded), eval(), inference_mode,
+B = 1, ``--threads`` torch threads, cpu; reset + warm-up calls, then reset again and time every call.
+Normalised random observations go straight into ``select_action`` (LeRobot's processors are skipped:
+they cost the same for every policy). Writes OUT_DIR/latency_<setting>.json (raw per-call latencies
+included) and OUT_DIR/latency.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import math
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig  # noqa: E402
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy  # noqa: E402
+from torch import Tensor, nn  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from lerobot_rdp import RollingDiffusionConfig, RollingDiffusionPolicy  # noqa: E402
+
+HORIZON, N_ACTION_STEPS, N_OBS_STEPS = 16, 8, 2
+ENCODER = dict(crop_shape=(84, 84), use_group_norm=True, pretrained_backbone_weights=None,
+               spatial_softmax_num_keypoints=32, use_separate_rgb_encoder_per_camera=False)
+SETTINGS: dict[str, dict[str, PolicyFeature]] = {
+    "image": {"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 96, 96)),
+              "observation.state": PolicyFeature(FeatureType.STATE, (2,))},
+    "keypoints": {"observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+                  "observation.environment_state": PolicyFeature(FeatureType.ENV, (16,))},
+}
+POLICIES = ["RDP", "DP-DDIM10", "DP-DDPM100", "DP-DDIM10-small"]
+OUTPUT = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
+
+
+@dataclass
+class Result:
+    name: str
+    description: str
+    params: int
+    denoiser_params: int
+    first_call_ms: float
+    first_call_nfe: int
+    steady_ms: list[float]  # one entry per steady-state select_action call
+    steady_nfe: list[int]
+    warmup_ms: list[float] = field(default_factory=list)
+
+    def stat(self, key: str) -> float:
+        x = np.asarray(self.steady_ms)
+        return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)), "max": float(x.max()),
+                "mean": float(x.mean()), "nfe": sum(self.steady_nfe) / len(self.steady_nfe)}[key]
+
+
+def n_params(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def make_rdp(features: dict[str, PolicyFeature]) -> tuple[nn.Module, nn.Module]:
+    cfg = RollingDiffusionConfig(input_features=features, output_features=OUTPUT, device="cpu",
+                                 horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
+                                 **ENCODER)
+    policy = RollingDiffusionPolicy(cfg)
+    policy.set_inference_steps(1)  # S = 1 (already the default); K_init stays at the config's 16
+    return policy, policy.denoiser
+
+
+def make_dp(features: dict[str, PolicyFeature], scheduler: str, steps: int,
+            down_dims: tuple[int, ...] = (512, 1024, 2048)) -> tuple[nn.Module, nn.Module]:
+    cfg = DiffusionConfig(input_features=features, output_features=OUTPUT, device="cpu",
+                          horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
+                          drop_n_last_frames=HORIZON - N_ACTION_STEPS - N_OBS_STEPS + 1,
+                          down_dims=down_dims, noise_scheduler_type=scheduler, num_train_timesteps=100,
+                          num_inference_steps=steps, **ENCODER)
+    policy = DiffusionPolicy(cfg)
+    return policy, policy.diffusion.unet
+
+
+def matched_down_dims(features: dict[str, PolicyFeature], target: int) -> tuple[int, int, int]:
+    """(b, 2b, 4b), b a multiple of n_groups = 8, whose U-Net size is closest to ``target``."""
+    best, best_gap = (8, 16, 32), math.inf
+    for base in range(8, 257, 8):
+        dims = (base, 2 * base, 4 * base)
+        size = n_params(make_dp(features, "DDIM", 10, dims)[1])
+        if abs(size - target) < best_gap:
+            best, best_gap = dims, abs(size - target)
+        if size > target:
+            break
+    return best
+
+
+def random_observation(features: dict[str, PolicyFeature]) -> dict[str, Tensor]:
+    """Normalised observations: images ~ N(0, 1) (MEAN_STD), states ~ U(-1, 1) (MIN_MAX)."""
+    return {k: torch.randn(1, *ft.shape) if ft.type is FeatureType.VISUAL else torch.rand(1, *ft.shape) * 2 - 1
+            for k, ft in features.items()}
+
+
+def timed_calls(policy: nn.Module, counter: list[int], features: dict[str, PolicyFeature], n: int,
+                bar: tqdm) -> tuple[list[float], list[int]]:
+    """``n`` select_action calls; per-call wall time (ms) and network evaluations."""
+    times, nfes = [], []
+    for _ in range(n):
+        obs = random_observation(features)
+        before = counter[0]
+        start = time.perf_counter()
+        policy.select_action(obs)
+        times.append((time.perf_counter() - start) * 1e3)
+        nfes.append(counter[0] - before)
+        bar.update(1)
+    return times, nfes
+
+
+def benchmark(name: str, description: str, policy: nn.Module, denoiser: nn.Module,
+              features: dict[str, PolicyFeature], warmup: int, steady: int) -> Result:
+    policy.eval()
+    counter = [0]
+    hook = denoiser.register_forward_hook(lambda *_: counter.__setitem__(0, counter[0] + 1))
+    with torch.inference_mode(), tqdm(total=warmup + 1 + steady, desc=f"{name:>14}", leave=False) as bar:
+        policy.reset()
+        warm_ms, _ = timed_calls(policy, counter, features, warmup, bar)
+        policy.reset()
+        first_ms, first_nfe = timed_calls(policy, counter, features, 1, bar)
+        steady_ms, steady_nfe = timed_calls(policy, counter, features, steady, bar)
+    hook.remove()
+    return Result(name, description, n_params(policy), n_params(denoiser), first_ms[0], first_nfe[0],
+                  steady_ms, steady_nfe, warm_ms)
+
+
+def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], list[str]]:
+    feats = SETTINGS[setting]
+    steady = math.ceil(args.calls / N_ACTION_STEPS) * N_ACTION_STEPS  # whole chunks: exact DP NFE/action
+    ddpm_steady = args.dp_ddpm_chunks * N_ACTION_STEPS
+    torch.manual_seed(args.seed)
+    rdp, rdp_den = make_rdp(feats)
+    dims = matched_down_dims(feats, n_params(rdp_den))
+    specs = [  # name, description, builder, warm-up calls, steady calls
+        ("RDP", "S=1, K_init=16", lambda: (rdp, rdp_den), args.warmup, steady),
+        ("DP-DDIM10", "down_dims (512,1024,2048)", lambda: make_dp(feats, "DDIM", 10), args.warmup, steady),
+        ("DP-DDPM100", "down_dims (512,1024,2048)", lambda: make_dp(feats, "DDPM", 100), min(args.warmup, 1),
+         ddpm_steady),
+        ("DP-DDIM10-small", "down_dims (" + ",".join(map(str, dims)) + ")", lambda: make_dp(feats, "DDIM", 10, dims), args.warmup, steady),
+    ]
+    results = []
+    for name, desc, build, warm, n in [s for s in specs if s[0] == "RDP" or s[0] in args.policies]:
+        torch.manual_seed(args.seed)
+        policy, den = build()
+        results.append(benchmark(name, desc, policy, den, feats, warm, n))
+        del policy, den
+    names = [r.name for r in results]
+    notes = [
+        f"steady = {steady} calls after the first call following reset() (--calls rounded up to whole "
+        f"{N_ACTION_STEPS}-action chunks), after {args.warmup} warm-up calls and a second reset().",
+        "first call: RDP runs its init phase (K_init evaluations) once per episode; DP computes a chunk.",
+        f"DP-DDIM10-small: down_dims {dims} = closest U-Net size to RDP's denoiser (multiples of "
+        "n_groups = 8); the observation encoder is identical, so totals differ by the denoisers only.",
+        "random weights, B = 1, processors skipped (normalised random observations into select_action).",
+    ]
+    if "DP-DDPM100" in names:
+        notes.append(f"DP-DDPM100: only {ddpm_steady} steady calls ({args.dp_ddpm_chunks} chunks, ~10 s each "
+                     f"at Push-T size on 2 cores) and {min(args.warmup, 1)} warm-up call.")
+    if setting == "image":
+        notes.append(f"DP encodes all n_obs_steps = {N_OBS_STEPS} frames per chunk; RDP encodes only the "
+                     "newest frame per call (cached features).")
+    return results, notes
+
+
+def format_table(results: list[Result]) -> str:
+    ref = results[0].stat("p99")
+    header = ["policy", "config", "params", "denoiser", "NFE/act", "1st NFE", "1st ms", "p50 ms", "p99 ms",
+              "max ms", "mean ms/act", "p99/RDP p99", "max/RDP p99"]
+    rows = [header] + [
+        [r.name, r.description, f"{r.params / 1e6:.2f}M", f"{r.denoiser_params / 1e6:.2f}M", f"{r.stat('nfe'):.3g}",
+         str(r.first_call_nfe), f"{r.first_call_ms:.1f}", f"{r.stat('p50'):.2f}", f"{r.stat('p99'):.2f}",
+         f"{r.stat('max'):.1f}", f"{r.stat('mean'):.2f}", f"{r.stat('p99') / ref:.1f}x",
+         f"{r.stat('max') / ref:.1f}x"] for r in results]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
+             for row in rows]
+    return "\n".join([lines[0], "-" * len(lines[0]), *lines[1:]])
+
+
+def check_targets(setting: str, results: list[Result]) -> list[tuple[str, bool]]:
+    by = {r.name: r for r in results}
+    rdp = by["RDP"]
+    checks = [(f"RDP steady NFE/action == 1 at S=1 (got {rdp.stat('nfe'):.3g})", rdp.stat("nfe") == 1.0)]
+    if setting == "keypoints":
+        for key in ("p50", "p99"):
+            checks.append((f"keypoints RDP {key} <= 2 ms (got {rdp.stat(key):.2f})", rdp.stat(key) <= 2.0))
+    if setting == "image":
+        checks.append((f"image RDP p50 <= 20 ms (got {rdp.stat('p50'):.2f})", rdp.stat("p50") <= 20.0))
+        for name, factor in (("DP-DDIM10", 50), ("DP-DDPM100", 500)):
+            if name not in by:
+                continue
+            ratio = by[name].stat("max") / rdp.stat("p99")
+            checks.append((f"image {name} max / RDP p99 >= {factor}x (got {ratio:.0f}x)", ratio >= factor))
+    return checks
+
+
+def machine_info(threads: int) -> dict[str, str | int]:
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor() or "unknown")
+    return {"date": dt.datetime.now().isoformat(timespec="seconds"), "cpu": cpu,
+            "logical_cpus": os.cpu_count() or 0,
+            "load_avg_1min": round(os.getloadavg()[0], 2), "torch": torch.__version__, "threads": threads, "python": platform.python_version()}
+
+
+def plot(all_results: dict[str, list[Result]], path: Path) -> None:
+    fig, axes = plt.subplots(len(all_results), 2, figsize=(13, 4.2 * len(all_results)), squeeze=False)
+    for (setting, results), (ax_t, ax_c) in zip(all_results.items(), axes):
+        for r in results:
+            x = np.sort(r.steady_ms)
+            ax_t.plot(np.arange(1, len(r.steady_ms) + 1), r.steady_ms, lw=0.9, label=r.name)
+            ax_c.step(x, np.arange(1, len(x) + 1) / len(x), where="post", label=r.name)
+        ax_t.set(yscale="log", xlabel="steady-state call index (after the first call)",
+                 ylabel="select_action latency (ms)", title=f"{setting}: per-call latency")
+        ax_c.set(xscale="log", xlabel="select_action latency (ms)", ylabel="fraction of calls",
+                 title=f"{setting}: latency CDF")
+        for ax in (ax_t, ax_c):
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def parse_args() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--settings", nargs="+", choices=list(SETTINGS), default=list(SETTINGS))
+    p.add_argument("--calls", type=int, default=400, help="steady-state calls for RDP and DDIM policies")
+    p.add_argument("--warmup", type=int, default=10, help="warm-up calls (DDPM-100: at most 1)")
+    p.add_argument("--policies", nargs="+", choices=POLICIES, default=POLICIES,
+                   help="policies to time; RDP (the reference of the ratios) always runs")
+    p.add_argument("--dp-ddpm-chunks", type=int, default=3, help="steady chunks timed for DP-DDPM100")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out-dir", type=Path, default=Path("benchmarks/results"))
+    return p.parse_args()
+
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(args.threads)
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    info = machine_info(args.threads)
+    print(" | ".join(f"{k}: {v}" for k, v in info.items()))
+    if os.getloadavg()[0] > 0.5:
+        print("WARNING: the machine is busy (1-min load average > 0.5): tail latencies will be inflated.")
+    all_results, all_ok = {}, True
+    for setting in args.settings:
+        results, notes = run_setting(setting, args)
+        all_results[setting] = results
+        checks = check_targets(setting, results)
+        all_ok &= all(ok for _, ok in checks)
+        print(f"\n== {setting} ==\n{format_table(results)}")
+        print("\n".join(f"  note: {n}" for n in notes))
+        print("\n".join(f"  {'PASS' if ok else 'FAIL'}: {msg}" for msg, ok in checks))
+        payload = {"setting": setting, "machine": info, "args": {k: str(v) for k, v in vars(args).items()},
+                   "notes": notes, "checks": [{"check": m, "pass": ok} for m, ok in checks],
+                   "policies": [asdict(r) | {k: r.stat(k) for k in ("p50", "p99", "max", "mean", "nfe")}
+                                for r in results]}
+        (args.out_dir / f"latency_{setting}.json").write_text(json.dumps(payload, indent=1))
+    plot(all_results, args.out_dir / "latency.png")
+    print(f"\nwrote {args.out_dir}/latency_<setting>.json and {args.out_dir / 'latency.png'}; "
+          f"all targets {'PASS' if all_ok else 'FAIL'}")
+
+
+if __name__ == "__main__":
+    main()

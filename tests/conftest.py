@@ -1,0 +1,81 @@
+"""Shared fixtures: small real LeRobotDatasets and configs, and a runner for LeRobot's CLIs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_rdp import RollingDiffusionConfig
+from lerobot_rdp.data.synthetic import make_synthetic_pusht
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def keypoint_features() -> dict[str, PolicyFeature]:
+    return {
+        "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+        "observation.environment_state": PolicyFeature(FeatureType.ENV, (16,)),
+    }
+
+
+def image_features() -> dict[str, PolicyFeature]:
+    return {
+        "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 96, 96)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+    }
+
+
+ACTION_FEATURES = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
+
+
+def small_config(inputs: dict | None = None, **overrides) -> RollingDiffusionConfig:
+    """A fast policy: keypoint inputs, a 2-layer 64-wide denoiser, window 8."""
+    kwargs = dict(
+        input_features=inputs or keypoint_features(),
+        output_features=dict(ACTION_FEATURES),
+        device="cpu",
+        horizon=8,
+        n_action_steps=4,
+        num_init_steps=8,
+        dim_model=64,
+        n_heads=4,
+        n_layers=2,
+        dim_feedforward=128,
+        diffusion_step_embed_dim=32,
+    )
+    kwargs.update(overrides)
+    return RollingDiffusionConfig(**kwargs)
+
+
+def keypoint_obs(batch_size: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "observation.state": torch.rand(batch_size, 2, generator=g) * 2 - 1,
+        "observation.environment_state": torch.rand(batch_size, 16, generator=g) * 2 - 1,
+    }
+
+
+@pytest.fixture(scope="session")
+def synthetic_dataset(tmp_path_factory) -> Path:
+    """A 4-episode Push-T-shaped image + state dataset, written with LeRobotDataset.create."""
+    root = tmp_path_factory.mktemp("data") / "synthetic_pusht"
+    make_synthetic_pusht(root, num_episodes=4, episode_length=30)
+    return root
+
+
+def run_cli(args: list[str], cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
+    """Run a console script of this environment offline; fail with its output on error."""
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled")
+    exe = BIN / args[0]
+    proc = subprocess.run([str(exe), *args[1:]], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+    if proc.returncode != 0:
+        pytest.fail(f"{' '.join(args)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-6000:]}")
+    return proc

@@ -1,0 +1,154 @@
+"""RollingDiffusionPolicy: evaluation counts, the sampling loop, checkpoints, determinism, learning."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import image_features, keypoint_obs, small_config
+from torch import nn
+
+from lerobot_rdp import RollingDiffusionPolicy
+
+
+def count_evals(policy: RollingDiffusionPolicy) -> list[int]:
+    calls = [0]
+    policy.denoiser.register_forward_hook(lambda *_: calls.__setitem__(0, calls[0] + 1))
+    return calls
+
+
+@pytest.mark.parametrize("steps,k_init", [(1, 8), (3, 5)])
+def test_network_evaluations_per_action(steps, k_init):
+    policy = RollingDiffusionPolicy(small_config(num_inference_steps=steps, num_init_steps=k_init)).eval()
+    calls = count_evals(policy)
+    obs = keypoint_obs(3)
+    assert policy.select_action(obs).shape == (3, 2)
+    assert calls[0] == k_init  # first call after reset(): the init phase only (a_0 is clean after it)
+    for i in range(20):
+        before = calls[0]
+        policy.select_action(obs)
+        assert calls[0] - before == steps  # steady state: S per action, batched over environments
+    policy.reset()
+    before = calls[0]
+    policy.select_action(obs)
+    assert calls[0] - before == k_init
+
+
+def test_chunk_rolls_the_window():
+    policy = RollingDiffusionPolicy(small_config(n_action_steps=4, num_init_steps=6)).eval()
+    calls = count_evals(policy)
+    chunk = policy.predict_action_chunk(keypoint_obs(2))
+    assert chunk.shape == (2, 4, 2)
+    assert calls[0] == 6 + 3  # init (emits the first action), then S = 1 for each of the other 3
+    policy.predict_action_chunk(keypoint_obs(2))
+    assert calls[0] == 9 + 4
+
+
+class OracleDenoiser(nn.Module):
+    """Knows the true trajectory; checks that every window it sees sits on one noise path per token."""
+
+    def __init__(self, policy: RollingDiffusionPolicy, traj: torch.Tensor):
+        super().__init__()
+        self.policy, self.traj, self.calls, self.noise = policy, traj, 0, {}
+
+    def forward(self, sample, tau, cond):
+        cfg = self.policy.config
+        k = 0 if self.calls < cfg.num_init_steps else 1 + (self.calls - cfg.num_init_steps) // cfg.num_inference_steps
+        self.calls += 1
+        x0 = self.traj[:, k : k + cfg.horizon]
+        alpha, sigma = (v[..., None] for v in self.policy.scheduler.alpha_sigma(tau))
+        eps = torch.where(sigma > 0, (sample - alpha * x0) / sigma.clamp_min(1e-12), torch.zeros_like(x0))
+        for w in range(cfg.horizon):
+            if tau[0, w] > 0:  # the noise implied for absolute token k + w never changes
+                seen = self.noise.setdefault(k + w, eps[:, w])
+                torch.testing.assert_close(eps[:, w], seen, atol=1e-4, rtol=0)
+        return {"sample": x0, "v_prediction": alpha * eps - sigma * x0}[cfg.prediction_type]
+
+
+@pytest.mark.parametrize("prediction,steps", [("sample", 1), ("v_prediction", 2)])
+def test_policy_loop_with_oracle_reproduces_trajectory(prediction, steps):
+    policy = RollingDiffusionPolicy(small_config(prediction_type=prediction, num_inference_steps=steps)).eval()
+    n = 30
+    t = torch.linspace(0, 6, n + policy.config.horizon)
+    traj = torch.stack([0.9 * torch.sin(t), 0.5 * torch.cos(t)], -1).expand(2, -1, -1)
+    policy.denoiser = OracleDenoiser(policy, traj)
+    actions = torch.stack([policy.select_action(keypoint_obs(2)) for _ in range(n)], 1)
+    torch.testing.assert_close(actions, traj[:, :n], atol=1e-4, rtol=0)
+    assert policy.denoiser.calls == policy.config.num_init_steps + (n - 1) * steps
+
+
+def test_same_seed_same_actions():
+    def rollout(seed):
+        torch.manual_seed(seed)
+        policy = RollingDiffusionPolicy(small_config()).eval()
+        return torch.stack([policy.select_action(keypoint_obs(2, seed=i)) for i in range(10)])
+
+    assert torch.equal(rollout(3), rollout(3))
+    assert not torch.equal(rollout(3), rollout(4))
+
+
+def test_save_load_round_trip_is_bit_exact(tmp_path):
+    torch.manual_seed(0)
+    policy = RollingDiffusionPolicy(small_config(inputs=image_features(), spatial_softmax_num_keypoints=8)).eval()
+    policy.save_pretrained(tmp_path)
+    assert {p.name for p in tmp_path.iterdir()} == {"config.json", "model.safetensors"}
+    loaded = RollingDiffusionPolicy.from_pretrained(tmp_path).eval()
+    assert loaded.config == policy.config
+    for (k, a), (k2, b) in zip(policy.state_dict().items(), loaded.state_dict().items(), strict=True):
+        assert k == k2 and torch.equal(a, b)
+    obs = {"observation.image": torch.rand(2, 3, 96, 96), "observation.state": torch.rand(2, 2)}
+    acts = []
+    for p in (policy, loaded):
+        torch.manual_seed(1)
+        acts.append(torch.stack([p.select_action(obs) for _ in range(5)]))
+    assert torch.equal(*acts)
+
+
+def test_loss_falls_when_overfitting_one_batch():
+    torch.manual_seed(0)
+    policy = RollingDiffusionPolicy(small_config()).train()
+    g = torch.Generator().manual_seed(0)
+    batch = {
+        "observation.state": torch.rand(16, 2, 2, generator=g),
+        "observation.environment_state": torch.rand(16, 2, 16, generator=g),
+        "action": torch.rand(16, 8, 2, generator=g) * 2 - 1,
+        "action_is_pad": torch.zeros(16, 8, dtype=torch.bool),
+    }
+    opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
+    losses = []
+    for _ in range(200):
+        loss, info = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    assert last < 0.5 * first, (first, last)
+    per_sample, _ = policy.forward(batch, reduction="none")
+    assert per_sample.shape == (16,)
+
+
+class ZeroDenoiser(nn.Module):
+    def forward(self, sample, tau, cond):
+        return torch.zeros_like(sample)
+
+
+def test_padding_and_clean_tokens_are_masked():
+    """With a denoiser that predicts 0 and sample prediction, the loss is the mean of ``a^2`` over
+    the tokens that are neither padding nor already clean."""
+    policy = RollingDiffusionPolicy(small_config(p_init=1.0)).train()
+    policy.denoiser = ZeroDenoiser()
+    batch = {
+        "observation.state": torch.rand(4, 2, 2),
+        "observation.environment_state": torch.rand(4, 2, 16),
+        "action": torch.rand(4, 8, 2),
+        "action_is_pad": torch.zeros(4, 8, dtype=torch.bool),
+    }
+    batch["action_is_pad"][:, 5:] = True
+    batch["action"][:, 5:] = 1e3  # garbage in the padded part must not reach the loss
+    tau = torch.tensor([0.0, 0.1, 0.5, 1.0])[:, None] * torch.linspace(0, 1, 8)  # sample 0: all clean
+    policy.scheduler.sample_training_times = lambda *args, **kwargs: tau
+    loss, _ = policy.forward(batch, reduction="none")
+    valid = (tau > 0) & ~batch["action_is_pad"]
+    expected = [(batch["action"][i][valid[i]] ** 2).mean() if valid[i].any() else torch.tensor(0.0) for i in range(4)]
+    torch.testing.assert_close(loss, torch.stack(expected))
+    assert loss.max() < 1.0

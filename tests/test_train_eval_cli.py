@@ -1,0 +1,73 @@
+"""The real thing, offline: lerobot-train on a LeRobotDataset, then lerobot-eval on gym-pusht."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from conftest import run_cli
+
+from lerobot_rdp import RollingDiffusionPolicy
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def checkpoint(synthetic_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "run"
+    run_cli(
+        [
+            "lerobot-train",
+            "--policy.type=rolling_diffusion",
+            "--dataset.repo_id=local/synthetic_pusht",
+            f"--dataset.root={synthetic_dataset}",
+            f"--output_dir={out}",
+            "--steps=6",
+            "--batch_size=4",
+            "--save_freq=6",
+            "--log_freq=3",
+            "--num_workers=0",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            "--wandb.enable=false",
+            "--policy.dim_model=64",
+            "--policy.n_layers=2",
+            "--policy.spatial_softmax_num_keypoints=8",
+        ],
+        cwd=out.parent,
+    )
+    return out / "checkpoints" / "last" / "pretrained_model"
+
+
+def test_train_writes_a_loadable_checkpoint(checkpoint):
+    files = {p.name for p in checkpoint.iterdir()}
+    assert {"config.json", "model.safetensors", "train_config.json", "policy_preprocessor.json",
+            "policy_postprocessor.json"} <= files
+    assert json.loads((checkpoint / "config.json").read_text())["type"] == "rolling_diffusion"
+    policy = RollingDiffusionPolicy.from_pretrained(checkpoint)
+    assert policy.config.dim_model == 64 and policy.config.image_features
+    assert all(torch.isfinite(p).all() for p in policy.parameters())
+
+
+def test_eval_on_gym_pusht(checkpoint, tmp_path):
+    out = tmp_path / "eval"
+    run_cli(
+        [
+            "lerobot-eval",
+            f"--policy.path={checkpoint}",
+            "--env.type=pusht",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
+            # gym-pusht's async vector envs fail under forkserver in LeRobot 0.6.1 (NamespaceNotFound).
+            "--eval.use_async_envs=false",
+            "--policy.device=cpu",
+            f"--output_dir={out}",
+        ],
+        cwd=tmp_path,
+    )
+    info = json.loads((out / "eval_info.json").read_text())
+    overall = info["overall"]
+    assert overall["n_episodes"] == 2
+    assert 0.0 <= overall["avg_max_reward"] <= 1.0
+    assert len(info["per_task"][0]["metrics"]["max_rewards"]) == 2
