@@ -71,3 +71,24 @@ def test_eval_on_gym_pusht(checkpoint, tmp_path):
     assert overall["n_episodes"] == 2
     assert 0.0 <= overall["avg_max_reward"] <= 1.0
     assert len(info["per_task"][0]["metrics"]["max_rewards"]) == 2
+
+
+@pytest.mark.parametrize("config", ["pusht_keypoints.json", "pusht_image.json"])
+def test_shipped_configs_train(config, tmp_path):
+    """The ready configs parse and train (two steps) on a dataset with the variant's features."""
+    from conftest import REPO
+
+    from lerobot_rdp.data.synthetic import make_synthetic_pusht
+
+    keypoints = "keypoints" in config
+    root = tmp_path / "data"
+    make_synthetic_pusht(root, num_episodes=2, episode_length=20, image=not keypoints, keypoints=keypoints)
+    out = tmp_path / "run"
+    run_cli(
+        ["lerobot-train", f"--config_path={REPO / 'configs' / config}", f"--dataset.root={root}",
+         f"--output_dir={out}", "--steps=2", "--save_freq=2", "--num_workers=0", "--batch_size=4"],
+        cwd=tmp_path,
+    )
+    saved = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
+    assert saved["policy"]["type"] == "rolling_diffusion"
+    assert saved["env"]["obs_type"] == ("environment_state_agent_pos" if keypoints else "pixels_agent_pos")

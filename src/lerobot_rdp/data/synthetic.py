@@ -12,26 +12,15 @@ from pathlib import Path
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-PUSHT_TASK = "Push the T-shaped block onto the T-shaped target."
+from lerobot_rdp.pusht.import_pusht import TASK, build_features
 
 
-def pusht_features(image: bool = True, keypoints: bool = False) -> dict:
-    """Feature spec matching `lerobot/pusht`'s info.json (plus the keypoint variant's env state)."""
-    features = {
-        "observation.state": {"dtype": "float32", "shape": (2,), "names": {"motors": ["x", "y"]}},
-        "action": {"dtype": "float32", "shape": (2,), "names": {"motors": ["x", "y"]}},
-        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
-        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
-        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
-    }
-    if image:
-        features["observation.image"] = {
-            "dtype": "image",
-            "shape": (96, 96, 3),
-            "names": ["height", "width", "channel"],
-        }
-    if keypoints:
-        features["observation.environment_state"] = {"dtype": "float32", "shape": (16,), "names": None}
+def _features(image: bool, keypoints: bool) -> dict:
+    features = build_features("image" if image else "keypoints")
+    if image and keypoints:
+        features["observation.environment_state"] = build_features("keypoints")["observation.environment_state"]
+    if not keypoints:
+        features.pop("observation.environment_state", None)
     return features
 
 
@@ -47,7 +36,7 @@ def make_synthetic_pusht(
     """Write and finalise a small dataset at ``root`` (which must not exist yet)."""
     rng = np.random.default_rng(seed)
     ds = LeRobotDataset.create(
-        repo_id=repo_id, fps=10, features=pusht_features(image, keypoints), root=root, use_videos=False
+        repo_id=repo_id, fps=10, features=_features(image, keypoints), root=root, use_videos=False
     )
     for _ in range(num_episodes):
         start, goal = rng.uniform(100, 412, size=2), rng.uniform(100, 412, size=2)
@@ -60,7 +49,7 @@ def make_synthetic_pusht(
                 "next.reward": np.array([s[i, 0]], dtype=np.float32),
                 "next.success": np.array([i == episode_length - 1]),
                 "next.done": np.array([i == episode_length - 1]),
-                "task": PUSHT_TASK,
+                "task": TASK,
             }
             if image:
                 img = np.zeros((96, 96, 3), dtype=np.uint8)
