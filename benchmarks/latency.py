@@ -4,6 +4,10 @@ Run (from the repository root, in the project's venv)::
 
     python benchmarks/latency.py [--settings image keypoints] [--calls 400] [--threads 2] \
         [--dp-ddpm-chunks 3] [--out-dir benchmarks/results]
+    # quick smoke test: --calls 24 --dp-ddpm-chunks 1 (--warmup N and --policies ... trim it further)
+
+Time it on a quiet machine: with --threads equal to the free cores, any other busy process makes
+OpenMP threads wait on each other and calls run tens of times slower.
 
 Settings: "image" (Push-T image: observation.image (3, 96, 96) + observation.state (2,)) and
 "keypoints" (observation.state (2,) + observation.environment_state (16,)); action (2,) in both.
@@ -73,6 +77,7 @@ class Result:
     steady_ms: list[float]  # one entry per steady-state select_action call
     steady_nfe: list[int]
     warmup_ms: list[float] = field(default_factory=list)
+    load_avg_1min: float = 0.0  # after the run: a busy machine inflates the tails
 
     def stat(self, key: str) -> float:
         x = np.asarray(self.steady_ms)
@@ -119,7 +124,8 @@ def matched_down_dims(features: dict[str, PolicyFeature], target: int) -> tuple[
 
 def random_observation(features: dict[str, PolicyFeature]) -> dict[str, Tensor]:
     """Normalised observations: images ~ N(0, 1) (MEAN_STD), states ~ U(-1, 1) (MIN_MAX)."""
-    return {k: torch.randn(1, *ft.shape) if ft.type is FeatureType.VISUAL else torch.rand(1, *ft.shape) * 2 - 1
+    return {k: torch.randn(1, *ft.shape) if ft.type is FeatureType.VISUAL
+            else torch.rand(1, *ft.shape) * 2 - 1
             for k, ft in features.items()}
 
 
@@ -151,7 +157,7 @@ def benchmark(name: str, description: str, policy: nn.Module, denoiser: nn.Modul
         steady_ms, steady_nfe = timed_calls(policy, counter, features, steady, bar)
     hook.remove()
     return Result(name, description, n_params(policy), n_params(denoiser), first_ms[0], first_nfe[0],
-                  steady_ms, steady_nfe, warm_ms)
+                  steady_ms, steady_nfe, warm_ms, round(os.getloadavg()[0], 2))
 
 
 def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], list[str]]:
@@ -161,12 +167,14 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     torch.manual_seed(args.seed)
     rdp, rdp_den = make_rdp(feats)
     dims = matched_down_dims(feats, n_params(rdp_den))
+    rdp_desc = f"S={rdp.config.num_inference_steps}, K_init={rdp.config.num_init_steps}"
+    small_desc = f"down_dims ({','.join(map(str, dims))})"
     specs = [  # name, description, builder, warm-up calls, steady calls
-        ("RDP", "S=1, K_init=16", lambda: (rdp, rdp_den), args.warmup, steady),
+        ("RDP", rdp_desc, lambda: (rdp, rdp_den), args.warmup, steady),
         ("DP-DDIM10", "down_dims (512,1024,2048)", lambda: make_dp(feats, "DDIM", 10), args.warmup, steady),
         ("DP-DDPM100", "down_dims (512,1024,2048)", lambda: make_dp(feats, "DDPM", 100), min(args.warmup, 1),
          ddpm_steady),
-        ("DP-DDIM10-small", "down_dims (" + ",".join(map(str, dims)) + ")", lambda: make_dp(feats, "DDIM", 10, dims), args.warmup, steady),
+        ("DP-DDIM10-small", small_desc, lambda: make_dp(feats, "DDIM", 10, dims), args.warmup, steady),
     ]
     results = []
     for name, desc, build, warm, n in [s for s in specs if s[0] == "RDP" or s[0] in args.policies]:
@@ -184,8 +192,8 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
         "random weights, B = 1, processors skipped (normalised random observations into select_action).",
     ]
     if "DP-DDPM100" in names:
-        notes.append(f"DP-DDPM100: only {ddpm_steady} steady calls ({args.dp_ddpm_chunks} chunks, ~10 s each "
-                     f"at Push-T size on 2 cores) and {min(args.warmup, 1)} warm-up call.")
+        notes.append(f"DP-DDPM100: only {ddpm_steady} steady calls ({args.dp_ddpm_chunks} chunk(s), "
+                     f"~10 s each at Push-T size on 2 cores) and {min(args.warmup, 1)} warm-up call.")
     if setting == "image":
         notes.append(f"DP encodes all n_obs_steps = {N_OBS_STEPS} frames per chunk; RDP encodes only the "
                      "newest frame per call (cached features).")
@@ -197,7 +205,8 @@ def format_table(results: list[Result]) -> str:
     header = ["policy", "config", "params", "denoiser", "NFE/act", "1st NFE", "1st ms", "p50 ms", "p99 ms",
               "max ms", "mean ms/act", "p99/RDP p99", "max/RDP p99"]
     rows = [header] + [
-        [r.name, r.description, f"{r.params / 1e6:.2f}M", f"{r.denoiser_params / 1e6:.2f}M", f"{r.stat('nfe'):.3g}",
+        [r.name, r.description, f"{r.params / 1e6:.2f}M", f"{r.denoiser_params / 1e6:.2f}M",
+         f"{r.stat('nfe'):.3g}",
          str(r.first_call_nfe), f"{r.first_call_ms:.1f}", f"{r.stat('p50'):.2f}", f"{r.stat('p99'):.2f}",
          f"{r.stat('max'):.1f}", f"{r.stat('mean'):.2f}", f"{r.stat('p99') / ref:.1f}x",
          f"{r.stat('max') / ref:.1f}x"] for r in results]
@@ -213,9 +222,9 @@ def check_targets(setting: str, results: list[Result]) -> list[tuple[str, bool]]
     checks = [(f"RDP steady NFE/action == 1 at S=1 (got {rdp.stat('nfe'):.3g})", rdp.stat("nfe") == 1.0)]
     if setting == "keypoints":
         for key in ("p50", "p99"):
-            checks.append((f"keypoints RDP {key} <= 2 ms (got {rdp.stat(key):.2f})", rdp.stat(key) <= 2.0))
+            checks.append((f"keypoints RDP {key} <= 2 ms (got {rdp.stat(key):.3f})", rdp.stat(key) <= 2.0))
     if setting == "image":
-        checks.append((f"image RDP p50 <= 20 ms (got {rdp.stat('p50'):.2f})", rdp.stat("p50") <= 20.0))
+        checks.append((f"image RDP p50 <= 20 ms (got {rdp.stat('p50'):.3f})", rdp.stat("p50") <= 20.0))
         for name, factor in (("DP-DDIM10", 50), ("DP-DDPM100", 500)):
             if name not in by:
                 continue
@@ -224,12 +233,13 @@ def check_targets(setting: str, results: list[Result]) -> list[tuple[str, bool]]
     return checks
 
 
-def machine_info(threads: int) -> dict[str, str | int]:
+def machine_info(threads: int) -> dict[str, str | int | float]:
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor() or "unknown")
     return {"date": dt.datetime.now().isoformat(timespec="seconds"), "cpu": cpu,
             "logical_cpus": os.cpu_count() or 0,
-            "load_avg_1min": round(os.getloadavg()[0], 2), "torch": torch.__version__, "threads": threads, "python": platform.python_version()}
+            "load_avg_1min": round(os.getloadavg()[0], 2), "torch": torch.__version__,
+            "threads": threads, "python": platform.python_version()}
 
 
 def plot(all_results: dict[str, list[Result]], path: Path) -> None:
@@ -272,7 +282,9 @@ def main() -> None:
     info = machine_info(args.threads)
     print(" | ".join(f"{k}: {v}" for k, v in info.items()))
     if os.getloadavg()[0] > 0.5:
-        print("WARNING: the machine is busy (1-min load average > 0.5): tail latencies will be inflated.")
+        print("WARNING: the machine is busy (1-min load average > 0.5). Latencies will be inflated; with "
+              "--threads equal to the free cores, OpenMP threads wait on each other and calls can run ~50x "
+              "slower. Time on a quiet machine.")
     all_results, all_ok = {}, True
     for setting in args.settings:
         results, notes = run_setting(setting, args)
