@@ -92,3 +92,19 @@ def test_shipped_configs_train(config, tmp_path):
     saved = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
     assert saved["policy"]["type"] == "rolling_diffusion"
     assert saved["env"]["obs_type"] == ("environment_state_agent_pos" if keypoints else "pixels_agent_pos")
+
+
+def test_long_rollout_stays_finite_and_in_bounds(checkpoint):
+    """A shorter version of benchmarks/long_rollout.py: chained episodes, the window never reset."""
+    import numpy as np
+
+    from lerobot_rdp.rollout import long_rollout, window_gaps
+
+    res = long_rollout(str(checkpoint), steps=400, episode_steps=100, seed=0)
+    actions = res["actions"]
+    assert actions.shape == (400, 2) and np.isfinite(actions).all()
+    assert ((actions >= res["low"]) & (actions <= res["high"])).all()
+    assert len(res["episodes"]) >= 4  # the env was reset under a rolling window
+    gaps = window_gaps(actions, res["predictions"])
+    np.testing.assert_allclose(gaps[:, 0], 0.0, atol=1e-3)  # a_0 is executed exactly as predicted
+    assert np.isfinite(gaps[:-8]).all()

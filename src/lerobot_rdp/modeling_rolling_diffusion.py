@@ -16,6 +16,7 @@ from torch import Tensor
 
 from .configuration_rolling_diffusion import RollingDiffusionConfig
 from .denoiser import RollingTransformerDenoiser
+from .model_card import build_model_card
 from .observation_encoder import RollingObservationEncoder
 from .rolling_scheduler import RollingDiffusionScheduler
 
@@ -61,13 +62,22 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
     def get_optim_params(self) -> dict:
         return self.parameters()
 
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):  # noqa: A002
+        """The Hub README.md: what RDP is, how to install the plugin, train/eval commands, S and K_init
+        (see ``lerobot_rdp.model_card``; renders and checks offline)."""
+        return build_model_card(self, dataset_repo_id, model_type, license, tags, cfg=cfg,
+                                dataset_meta=dataset_meta)
+
     # ---------------------------------------------------------------------------------- inference
     def reset(self) -> None:
         """Forget the window and the observation history. Call on every ``env.reset()``."""
         self._window: Tensor | None = None  # (B, W, A), normalised actions at rolling t = 1
         self._history: Tensor | None = None  # (B, n_obs_steps, F), cached per-frame features
         self._last_action: Tensor | None = None  # (B, A), for on_nonfinite_observation="hold"
-        self.last_prediction: Tensor | None = None  # (B, W, A), clean-window estimate of the last step
+        # For inspection (plots, drift checks): the last step's clean-window estimate and the window
+        # it left, just before the shift, when token w sits at tau = w / W.
+        self.last_prediction: Tensor | None = None  # (B, W, A)
+        self.last_window: Tensor | None = None  # (B, W, A)
 
     def set_inference_steps(self, num_inference_steps: int, num_init_steps: int | None = None) -> None:
         """Change ``S`` (and ``K_init``) of a trained policy without retraining; takes effect at once."""
@@ -140,6 +150,7 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
             window = self._sweep(window, self.scheduler.init_schedule, cond)
         else:
             window = self._sweep(self._window, self.scheduler.rolling_schedule, cond)
+        self.last_window = window
         fresh = torch.randn(window.shape[0], self.action_dim, device=window.device, dtype=window.dtype)
         action, self._window = self.scheduler.shift(window, fresh)
         return action
