@@ -1,0 +1,160 @@
+"""Push-T score at equal training budget: RDP against LeRobot's DiffusionPolicy (DDIM-10).
+
+    python benchmarks/pusht_quality.py                      # keypoints, 5,000 steps each (CPU: ~70 min)
+    python benchmarks/pusht_quality.py --variant image --steps 500
+    python benchmarks/pusht_quality.py --rdp-checkpoint PATH  # reuse an RDP run of the same budget
+
+Both policies are trained with `lerobot-train` on the same imported Push-T data with the same steps,
+batch size, seed and observation encoder, then evaluated with `lerobot-eval` on gym-pusht: the same
+`--episodes` per evaluation seed, for each of `--eval-seeds`. It prints avg_max_reward and pc_success
+(mean and spread over seeds), then sweeps RDP's inference knobs without retraining (S in {1, 2, 4},
+two K_init) against their measured per-call latency. Runs go under outputs/quality/; a finished
+training run there is reused, never overwritten.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+ENV = dict(os.environ, HF_HUB_OFFLINE="1", WANDB_MODE="disabled")
+
+# DiffusionPolicy at the issue's CPU size: down_dims (64, 128, 256), DDIM-10, same window as RDP.
+DP_ARGS = [
+    "--policy.type=diffusion", "--policy.down_dims=[64,128,256]", "--policy.horizon=16",
+    "--policy.n_action_steps=8", "--policy.n_obs_steps=2", "--policy.noise_scheduler_type=DDIM",
+    "--policy.num_inference_steps=10", "--policy.pretrained_backbone_weights=null",
+    "--policy.use_group_norm=true", "--policy.crop_shape=[84,84]", "--policy.device=cpu",
+    "--policy.push_to_hub=false", "--policy.optimizer_lr=1e-4",
+]
+
+
+def sh(args: list[str], log: Path) -> None:
+    print("+", " ".join(args), f"> {log}", flush=True)
+    with log.open("w") as f:
+        subprocess.run(args, check=True, env=ENV, stdout=f, stderr=subprocess.STDOUT)
+
+
+def ensure_data(variant: str, zarr: str) -> Path:
+    root = REPO / "outputs" / "data" / f"pusht_{variant}"
+    if not (root / "meta" / "info.json").exists():
+        sh([str(BIN / "lerobot-rdp-import-pusht"), f"--zarr={zarr}", f"--root={root}", f"--variant={variant}"],
+           root.parent / f"import_{variant}.log")
+    return root
+
+
+def train(name: str, policy_args: list[str], data: Path, args: argparse.Namespace, out: Path) -> Path:
+    ckpt = out / name / "checkpoints" / "last" / "pretrained_model"
+    if ckpt.exists():
+        print(f"reusing {ckpt}")
+        return ckpt
+    t0 = time.time()
+    sh([str(BIN / "lerobot-train"), *policy_args, f"--dataset.repo_id=local/pusht_{args.variant}",
+        f"--dataset.root={data}", f"--steps={args.steps}", f"--batch_size={args.batch_size}",
+        f"--seed={args.seed}", f"--save_freq={args.steps}", "--num_workers=1", "--wandb.enable=false",
+        f"--output_dir={out / name}"], out / f"{name}_train.log")
+    (out / f"{name}_train_minutes.txt").write_text(f"{(time.time() - t0) / 60:.1f}\n")
+    return ckpt
+
+
+def evaluate(ckpt: Path, tag: str, args: argparse.Namespace, out: Path, overrides: list[str] = ()) -> dict:
+    obs_type = "environment_state_agent_pos" if args.variant == "keypoints" else "pixels_agent_pos"
+    per_seed = []
+    for seed in args.eval_seeds:
+        eval_dir = out / "eval" / f"{tag}_seed{seed}"
+        info_path = eval_dir / "eval_info.json"
+        if not info_path.exists():
+            sh([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *overrides, "--env.type=pusht",
+                f"--env.obs_type={obs_type}", f"--eval.n_episodes={args.episodes}", "--eval.batch_size=10",
+                "--eval.use_async_envs=false", "--policy.device=cpu", f"--seed={seed}",
+                f"--output_dir={eval_dir}"], out / "eval" / f"{tag}_seed{seed}.log")
+        per_seed.append(json.loads(info_path.read_text())["overall"])
+    rewards = [o["avg_max_reward"] for o in per_seed]
+    success = [o["pc_success"] for o in per_seed]
+    return {"avg_max_reward": float(np.mean(rewards)), "avg_max_reward_std": float(np.std(rewards)),
+            "pc_success": float(np.mean(success)), "pc_success_std": float(np.std(success)),
+            "episodes": sum(o["n_episodes"] for o in per_seed)}
+
+
+def rdp_latency_ms(ckpt: Path, steps: int, k_init: int, calls: int = 300) -> float:
+    import torch
+
+    from lerobot_rdp import RollingDiffusionPolicy
+
+    torch.set_num_threads(2)
+    policy = RollingDiffusionPolicy.from_pretrained(ckpt).eval()
+    policy.set_inference_steps(steps, k_init)
+    obs = {k: torch.rand(1, *ft.shape) for k, ft in policy.config.input_features.items()}
+    times = []
+    with torch.inference_mode():
+        policy.select_action(obs)
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            policy.select_action(obs)
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--variant", choices=["keypoints", "image"], default="keypoints")
+    p.add_argument("--steps", type=int, default=5000)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--eval-seeds", type=int, nargs="+", default=[1000, 2000])
+    p.add_argument("--k-init", type=int, nargs=2, default=[16, 4])
+    p.add_argument("--rdp-checkpoint", type=Path, default=None)
+    p.add_argument("--no-sweep", action="store_true")
+    p.add_argument("--zarr", default=os.environ.get(
+        "PUSHT_ZARR", str(REPO.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr")))
+    args = p.parse_args()
+
+    out = REPO / "outputs" / "quality" / f"{args.variant}_s{args.steps}_b{args.batch_size}_seed{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    data = ensure_data(args.variant, args.zarr)
+    rdp_cfg = REPO / "configs" / f"pusht_{args.variant}.json"
+    rdp = args.rdp_checkpoint or train("rdp", [f"--config_path={rdp_cfg}"], data, args, out)
+    dp = train("dp_ddim10", DP_ARGS, data, args, out)
+
+    rows = {"RDP (S=1)": evaluate(rdp, "rdp", args, out), "DP DDIM-10": evaluate(dp, "dp", args, out)}
+    sweep = []
+    if not args.no_sweep:
+        for k_init in args.k_init:
+            for s in (1, 2, 4):
+                over = [f"--policy.num_inference_steps={s}", f"--policy.num_init_steps={k_init}"]
+                res = evaluate(rdp, f"rdp_S{s}_K{k_init}", args, out, over)
+                sweep.append({"S": s, "K_init": k_init, "latency_ms_p50": rdp_latency_ms(rdp, s, k_init), **res})
+
+    report = {"variant": args.variant, "steps": args.steps, "batch_size": args.batch_size, "seed": args.seed,
+              "eval_seeds": args.eval_seeds, "episodes_per_seed": args.episodes, "policies": rows, "sweep": sweep,
+              "date": time.strftime("%Y-%m-%d"), "rdp_checkpoint": str(rdp), "dp_checkpoint": str(dp)}
+    (out / "quality.json").write_text(json.dumps(report, indent=2))
+
+    print(f"\nPush-T {args.variant}, {args.steps} steps x batch {args.batch_size}, seed {args.seed}; "
+          f"{args.episodes} episodes x eval seeds {args.eval_seeds}")
+    print(f"{'policy':<12} {'avg_max_reward':>16} {'pc_success':>14}")
+    for name, r in rows.items():
+        print(f"{name:<12} {r['avg_max_reward']:>9.3f} ± {r['avg_max_reward_std']:.3f} "
+              f"{r['pc_success']:>7.1f} ± {r['pc_success_std']:.1f}")
+    ratio = rows["RDP (S=1)"]["avg_max_reward"] / max(rows["DP DDIM-10"]["avg_max_reward"], 1e-9)
+    print(f"RDP / DP avg_max_reward: {ratio:.2f}x (target >= 2x)")
+    if sweep:
+        print(f"\n{'S':>3} {'K_init':>7} {'p50 ms':>8} {'avg_max_reward':>15} {'pc_success':>11}")
+        for r in sweep:
+            print(f"{r['S']:>3} {r['K_init']:>7} {r['latency_ms_p50']:>8.2f} {r['avg_max_reward']:>15.3f} "
+                  f"{r['pc_success']:>11.1f}")
+    print(f"\nwrote {out / 'quality.json'}")
+
+
+if __name__ == "__main__":
+    main()
