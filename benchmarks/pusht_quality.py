@@ -8,7 +8,7 @@ Both policies are trained with `lerobot-train` on the same imported Push-T data 
 batch size, seed and observation encoder, then evaluated with `lerobot-eval` on gym-pusht: the same
 `--episodes` per evaluation seed, for each of `--eval-seeds`. It prints avg_max_reward and pc_success
 (mean and spread over seeds), then sweeps RDP's inference knobs without retraining (S in {1, 2, 4},
-two K_init) against their measured per-call latency. Runs go under outputs/quality/; a finished
+two K_init, on the first evaluation seed) against their measured per-call latency. Runs go under outputs/quality/; a finished
 training run there is reused, never overwritten.
 """
 
@@ -66,10 +66,11 @@ def train(name: str, policy_args: list[str], data: Path, args: argparse.Namespac
     return ckpt
 
 
-def evaluate(ckpt: Path, tag: str, args: argparse.Namespace, out: Path, overrides: list[str] = ()) -> dict:
+def evaluate(ckpt: Path, tag: str, args: argparse.Namespace, out: Path, overrides: list[str] = (),
+             seeds: list[int] | None = None) -> dict:
     obs_type = "environment_state_agent_pos" if args.variant == "keypoints" else "pixels_agent_pos"
     per_seed = []
-    for seed in args.eval_seeds:
+    for seed in seeds or args.eval_seeds:
         eval_dir = out / "eval" / f"{tag}_seed{seed}"
         info_path = eval_dir / "eval_info.json"
         if not info_path.exists():
@@ -132,7 +133,8 @@ def main() -> None:
         for k_init in args.k_init:
             for s in (1, 2, 4):
                 over = [f"--policy.num_inference_steps={s}", f"--policy.num_init_steps={k_init}"]
-                res = evaluate(rdp, f"rdp_S{s}_K{k_init}", args, out, over)
+                # One evaluation seed per sweep point keeps the sweep within the CPU budget.
+                res = evaluate(rdp, f"rdp_S{s}_K{k_init}", args, out, over, seeds=args.eval_seeds[:1])
                 sweep.append({"S": s, "K_init": k_init, "latency_ms_p50": rdp_latency_ms(rdp, s, k_init), **res})
 
     report = {"variant": args.variant, "steps": args.steps, "batch_size": args.batch_size, "seed": args.seed,
