@@ -73,7 +73,7 @@ def latency_ms(checkpoint: Path, calls: int = 300) -> dict[str, float]:
 
 
 def main() -> None:
-    steps = os.environ.get("DEMO_STEPS", "6000")
+    steps = os.environ.get("DEMO_STEPS", "5000")
     episodes = os.environ.get("DEMO_EPISODES", "50")
     train_dir = fresh_dir(OUT / "train")
     t0 = time.time()
