@@ -14,6 +14,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor
 
+from .checkpoint import load_checked
 from .configuration_rolling_diffusion import RollingDiffusionConfig
 from .denoiser import RollingTransformerDenoiser
 from .model_card import build_model_card
@@ -61,6 +62,12 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
 
     def get_optim_params(self) -> dict:
         return self.parameters()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
+        """LeRobot's loader, with clear errors for another policy type's checkpoint, an unknown
+        config field and a corrupt model.safetensors (see ``lerobot_rdp.checkpoint``)."""
+        return load_checked(super().from_pretrained, pretrained_name_or_path, config=config, **kwargs)
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):  # noqa: A002
         """The Hub README.md: what RDP is, how to install the plugin, train/eval commands, S and K_init

@@ -1,0 +1,218 @@
+"""The Hub model card (README.md) of a rolling_diffusion checkpoint.
+
+`PreTrainedPolicy.push_model_to_hub` calls `policy.generate_model_card(...)` and saves the result as
+the repo's README.md. LeRobot's generic template does not know this policy type (it has no
+description, no install step for the plugin and the wrong evaluation command), so
+`RollingDiffusionPolicy.generate_model_card` builds the card here instead, keeping LeRobot's card
+metadata (`ModelCardData`: license, library_name, pipeline_tag, tags, datasets).
+
+Rendering needs no network. LeRobot's own `generate_model_card` ends with `card.validate()`, which
+POSTs the card to https://huggingface.co/api/validate-yaml; that fails offline, and the Hub checks
+the metadata again on upload anyway, so `validate_card_offline` checks what can be checked locally:
+the YAML header parses back and carries the metadata LeRobot sets.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from huggingface_hub import ModelCard, ModelCardData
+
+if TYPE_CHECKING:
+    from lerobot.configs.train import TrainPipelineConfig
+
+    from .modeling_rolling_diffusion import RollingDiffusionPolicy
+
+INSTALL_COMMAND = "pip install lerobot_policy_rdp"
+REQUIRED_METADATA = ("license", "library_name", "pipeline_tag", "tags")
+
+TEMPLATE = """\
+---
+# For reference on model card metadata, see the spec: https://github.com/huggingface/hub-docs/blob/main/modelcard.md?plain=1
+# prettier-ignore
+{{ card_data }}
+---
+
+# Rolling Diffusion Policy{% if policy_repo_id %} `{{ policy_repo_id }}`{% endif %}
+
+This is a **Rolling Diffusion Policy** (RDP, `rolling_diffusion`) trained with
+[LeRobot](https://github.com/huggingface/lerobot) through the `lerobot_policy_rdp` plugin.
+
+RDP is a diffusion policy that keeps a **rolling window** of the next W = {{ rdp.horizon }} actions,
+each at its own noise level (per-token diffusion time `tau_w = (w + t) / W`). Every control step runs
+S = {{ rdp.num_inference_steps }} network evaluation(s) on the window, emits the now clean first action and
+appends fresh noise at the far end: **{{ "one network evaluation" if rdp.num_inference_steps == 1 else rdp.num_inference_steps ~ " network evaluations" }} per action**
+instead of a full denoising chain per action chunk. The first call after `reset()` runs an init phase of
+K_init = {{ rdp.num_init_steps }} evaluations that turns pure noise into a rolling window.
+
+## Install
+
+The policy type is provided by a LeRobot plugin; LeRobot discovers it by its distribution name, no
+extra flag needed:
+
+```bash
+{{ install_command }}
+```
+
+Requires Python >= 3.12 and `lerobot` 0.6.x{% if training %} (trained with LeRobot {{ training.lerobot_version }}){% endif %}.
+
+## Evaluate
+
+```bash
+lerobot-eval \\
+  --policy.path={{ policy_repo_id | default("<hf_user>/<policy_repo_id>", true) }} \\
+  --env.type=pusht \\
+  --eval.n_episodes=50 \\
+  --eval.batch_size=10 \\
+  --eval.use_async_envs=false \\
+  --policy.device=cuda
+```
+{% if rdp.env_state %}
+This policy reads `observation.environment_state` (keypoints): add `--env.obs_type=environment_state_agent_pos`.
+{% endif %}
+`--eval.use_async_envs=false` is needed with LeRobot 0.6.1 (its async gym-pusht envs fail with
+`NamespaceNotFound: gym_pusht`). In Python:
+
+```python
+import lerobot_rdp  # registers the policy type
+from lerobot_rdp import RollingDiffusionPolicy
+
+policy = RollingDiffusionPolicy.from_pretrained("{{ policy_repo_id | default("<hf_user>/<policy_repo_id>", true) }}")
+policy.reset()  # on every env.reset()
+action = policy.select_action(batch)  # one action per call (S network evaluations)
+```
+
+## Train your own
+
+```bash
+lerobot-train \\
+  --policy.type=rolling_diffusion \\
+  --dataset.repo_id={{ dataset_repo_id | default("<hf_user>/<dataset>", true) }} \\
+  --policy.horizon={{ rdp.horizon }} \\
+  --policy.num_inference_steps={{ rdp.num_inference_steps }} \\
+  --policy.num_init_steps={{ rdp.num_init_steps }} \\
+  --output_dir=outputs/train/rdp \\
+  --policy.device=cuda \\
+  --policy.repo_id=${HF_USER}/<policy_repo_id>
+```
+
+## Configuration
+
+| Setting | Value |
+| --- | --- |
+| Window / horizon W | {{ rdp.horizon }} |
+| Network evaluations per action S (`num_inference_steps`) | {{ rdp.num_inference_steps }} |
+| Init-phase evaluations K_init (`num_init_steps`) | {{ rdp.num_init_steps }} |
+| Init-sample fraction in training `p_init` | {{ rdp.p_init }} |
+| Prediction type | `{{ rdp.prediction_type }}` |
+| Noise schedule | `{{ rdp.noise_schedule }}` |
+| Observation steps | {{ rdp.n_obs_steps }} |
+| Actions per `predict_action_chunk` | {{ rdp.n_action_steps }} |
+| Denoiser | transformer, dim {{ rdp.dim_model }}, {{ rdp.n_layers }} layers, {{ rdp.n_heads }} heads |
+{% if rdp.image %}| Vision backbone | {{ rdp.vision_backbone }}{% if rdp.use_group_norm %} (GroupNorm){% endif %} |
+{% endif %}{% if rdp.num_parameters %}| Parameters | {{ "{:,}".format(rdp.num_parameters) }} |
+{% endif %}
+`S` and `K_init` can be changed after training without retraining:
+`policy.set_inference_steps(S, K_init)` or `--policy.num_inference_steps=...` at evaluation time.
+{% if input_features or output_features %}
+## Inputs & Outputs
+{% if input_features %}
+| Input | Type | Shape |
+| --- | --- | --- |
+{% for name, feature in input_features.items() %}| `{{ name }}` | {{ feature.type.value }} | `{{ feature.shape }}` |
+{% endfor %}{% endif %}{% if output_features %}
+| Output | Type | Shape |
+| --- | --- | --- |
+{% for name, feature in output_features.items() %}| `{{ name }}` | {{ feature.type.value }} | `{{ feature.shape }}` |
+{% endfor %}{% endif %}{% endif %}
+{% if dataset %}
+## Training dataset
+
+- **Repository:** [{{ dataset.repo_id }}](https://huggingface.co/datasets/{{ dataset.repo_id }})
+- **Episodes:** {{ dataset.episodes }}
+- **Frames:** {{ dataset.frames }}
+- **Frame rate:** {{ dataset.fps }} FPS
+{% endif %}
+{% if training %}
+## Training run
+
+| Setting | Value |
+| --- | --- |
+| Training steps | {{ training.steps }} |
+| Batch size | {{ training.batch_size }} |
+{% if training.optimizer %}| Optimizer | {{ training.optimizer }} |
+{% endif %}{% if training.lr %}| Learning rate | {{ training.lr }} |
+{% endif %}{% if training.seed is not none %}| Seed | {{ training.seed }} |
+{% endif %}| LeRobot version | {{ training.lerobot_version }} |
+{% endif %}
+## Citation
+
+Rolling Diffusion Policy follows Jung et al.; please cite it together with LeRobot:
+
+```bibtex
+@misc{cadene2024lerobot,
+    author = {Cadene, Remi and Alibert, Simon and Soare, Alexander and Gallouedec, Quentin and Zouitine, Adil and Palma, Steven and Kooijmans, Pepijn and Aractingi, Michel and Shukor, Mustafa and Aubakirova, Dana and Russi, Martino and Capuano, Francesco and Pascal, Caroline and Choghari, Jade and Moss, Jess and Wolf, Thomas},
+    title = {LeRobot: State-of-the-art Machine Learning for Real-World Robotics in Pytorch},
+    howpublished = "\\url{https://github.com/huggingface/lerobot}",
+    year = {2024}
+}
+```
+"""
+
+
+def rdp_context(policy: RollingDiffusionPolicy) -> dict[str, Any]:
+    """The RDP-specific values the card shows."""
+    cfg = policy.config
+    names = ("horizon", "num_inference_steps", "num_init_steps", "p_init", "prediction_type",
+             "noise_schedule", "n_obs_steps", "n_action_steps", "dim_model", "n_layers", "n_heads",
+             "vision_backbone", "use_group_norm")
+    ctx = {name: getattr(cfg, name) for name in names}
+    ctx["image"] = bool(cfg.image_features)
+    ctx["env_state"] = cfg.env_state_feature is not None
+    ctx["num_parameters"] = sum(p.numel() for p in policy.parameters())
+    return ctx
+
+
+def build_model_card(
+    policy: RollingDiffusionPolicy,
+    dataset_repo_id: str | None,
+    model_type: str,
+    license: str | None,  # noqa: A002 - LeRobot's argument name
+    tags: list[str] | None,
+    cfg: TrainPipelineConfig | None = None,
+    dataset_meta: Any = None,
+) -> ModelCard:
+    """Render the card; same signature (after ``policy``) as ``PreTrainedPolicy.generate_model_card``."""
+    from lerobot.policies.pretrained import _build_card_context
+
+    card_data = ModelCardData(
+        license=license or "apache-2.0",
+        library_name="lerobot",
+        pipeline_tag="robotics",
+        tags=sorted(set(tags or []).union({"robotics", "lerobot", model_type, "rolling_diffusion",
+                                            "diffusion-policy"})),
+        model_name=model_type,
+        datasets=dataset_repo_id,
+    )
+    context = _build_card_context(cfg, dataset_meta, policy.config.input_features,
+                                  policy.config.output_features)
+    context.update(
+        policy_repo_id=getattr(policy.config, "repo_id", None),
+        dataset_repo_id=dataset_repo_id,
+        install_command=INSTALL_COMMAND,
+        rdp=rdp_context(policy),
+    )
+    card = ModelCard.from_template(card_data, template_str=TEMPLATE, **context)
+    validate_card_offline(card)
+    return card
+
+
+def validate_card_offline(card: ModelCard) -> None:
+    """Check locally what the Hub's validate-yaml endpoint would: the header parses back and holds
+    LeRobot's metadata. Raises ``ValueError`` naming what is missing."""
+    data = ModelCard(str(card)).data.to_dict()
+    missing = [key for key in REQUIRED_METADATA if not data.get(key)]
+    if missing:
+        raise ValueError(f"Model card metadata lacks {missing}; got {sorted(data)}.")
+    if "rolling_diffusion" not in data["tags"]:
+        raise ValueError(f"Model card tags {data['tags']} lack 'rolling_diffusion'.")
