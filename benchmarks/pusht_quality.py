@@ -40,6 +40,7 @@ DP_ARGS = [
 
 def sh(args: list[str], log: Path) -> None:
     print("+", " ".join(args), f"> {log}", flush=True)
+    log.parent.mkdir(parents=True, exist_ok=True)
     with log.open("w") as f:
         subprocess.run(args, check=True, env=ENV, stdout=f, stderr=subprocess.STDOUT)
 
