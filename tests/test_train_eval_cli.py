@@ -107,4 +107,6 @@ def test_long_rollout_stays_finite_and_in_bounds(checkpoint):
     assert len(res["episodes"]) >= 4  # the env was reset under a rolling window
     gaps = window_gaps(actions, res["predictions"])
     np.testing.assert_allclose(gaps[:, 0], 0.0, atol=1e-3)  # a_0 is executed exactly as predicted
-    assert np.isfinite(gaps[:-8]).all()
+    horizon = res["predictions"].shape[1]
+    assert np.isfinite(gaps[: len(actions) - horizon + 1]).all()  # every token whose action was executed
+    assert np.isnan(gaps[-1, 1:]).all()
