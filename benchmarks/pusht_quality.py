@@ -87,23 +87,13 @@ def evaluate(ckpt: Path, tag: str, args: argparse.Namespace, out: Path, override
             "episodes": sum(o["n_episodes"] for o in per_seed)}
 
 
-def rdp_latency_ms(ckpt: Path, steps: int, k_init: int, calls: int = 300) -> float:
-    import torch
-
+def rdp_latency_ms(ckpt: Path, steps: int, k_init: int) -> float:
     from lerobot_rdp import RollingDiffusionPolicy
+    from lerobot_rdp.timing import select_action_latencies_ms
 
-    torch.set_num_threads(2)
-    policy = RollingDiffusionPolicy.from_pretrained(ckpt).eval()
+    policy = RollingDiffusionPolicy.from_pretrained(ckpt)
     policy.set_inference_steps(steps, k_init)
-    obs = {k: torch.rand(1, *ft.shape) for k, ft in policy.config.input_features.items()}
-    times = []
-    with torch.inference_mode():
-        policy.select_action(obs)
-        for _ in range(calls):
-            t0 = time.perf_counter()
-            policy.select_action(obs)
-            times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+    return float(np.median(select_action_latencies_ms(policy)))
 
 
 def main() -> None:

@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -55,20 +54,11 @@ def fresh_dir(base: Path) -> Path:
     return base.parent / f"{base.name}_{i}"
 
 
-def latency_ms(checkpoint: Path, calls: int = 300) -> dict[str, float]:
-    """Per-call select_action latency of the trained policy on dataset-shaped inputs, 2 threads."""
+def latency_ms(checkpoint: Path) -> dict[str, float]:
     from lerobot_rdp import RollingDiffusionPolicy
+    from lerobot_rdp.timing import select_action_latencies_ms
 
-    torch.set_num_threads(2)
-    policy = RollingDiffusionPolicy.from_pretrained(checkpoint).eval()
-    obs = {k: torch.rand(1, *ft.shape) * 2 - 1 for k, ft in policy.config.input_features.items()}
-    times = []
-    with torch.inference_mode():
-        policy.select_action(obs)  # the one-off init phase, excluded
-        for _ in range(calls):
-            t0 = time.perf_counter()
-            policy.select_action(obs)
-            times.append((time.perf_counter() - t0) * 1e3)
+    times = select_action_latencies_ms(RollingDiffusionPolicy.from_pretrained(checkpoint))
     return {"p50": float(np.median(times)), "p99": float(np.percentile(times, 99))}
 
 
