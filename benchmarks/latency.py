@@ -17,7 +17,8 @@ RDP (default config, S = 1 evaluation per action, K_init = 16), DP DDIM-10 and D
 size (down_dims (512, 1024, 2048)), and DP DDIM-10 with down_dims shrunk until its U-Net has about as
 many parameters as RDP's denoiser ("matched").
 
-Measured per policy: network evaluations (NFE) per action, counted by a forward hook on the denoiser
+The encoder's convolutions run channels-last in every policy (RDP does so in eval mode; the benchmark
+converts DP's encoder the same way). Measured per policy: network evaluations (NFE) per action, counted by a forward hook on the denoiser
 (RDP: ``policy.denoiser``; DP: ``policy.diffusion.unet``); ``select_action`` latency p50 / p99 / max
 over the steady-state calls; mean compute per action; the first call after ``reset()`` (RDP's one-off
 init phase) separately; parameter counts. Protocol: random weights (seeded), eval(), inference_mode,
@@ -106,6 +107,8 @@ def make_dp(features: dict[str, PolicyFeature], scheduler: str, steps: int,
                           down_dims=down_dims, noise_scheduler_type=scheduler, num_train_timesteps=100,
                           num_inference_steps=steps, **ENCODER)
     policy = DiffusionPolicy(cfg)
+    if hasattr(policy.diffusion, "rgb_encoder"):  # the same conv layout as RDP's eval mode
+        policy.diffusion.rgb_encoder.to(memory_format=torch.channels_last)
     return policy, policy.diffusion.unet
 
 
@@ -190,6 +193,8 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
         f"DP-DDIM10-small: down_dims {dims} = closest U-Net size to RDP's denoiser (multiples of "
         "n_groups = 8); the observation encoder is identical, so totals differ by the denoisers only.",
         "random weights, B = 1, processors skipped (normalised random observations into select_action).",
+        "the ResNet's convolutions run channels-last in every policy (RDP's eval-mode default, applied to "
+        "DP's encoder by this benchmark).",
     ]
     if "DP-DDPM100" in names:
         notes.append(f"DP-DDPM100: only {ddpm_steady} steady calls ({args.dp_ddpm_chunks} chunk(s), "

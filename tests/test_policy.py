@@ -50,7 +50,7 @@ class OracleDenoiser(nn.Module):
         super().__init__()
         self.policy, self.traj, self.calls, self.noise = policy, traj, 0, {}
 
-    def forward(self, sample, tau, cond):
+    def forward(self, sample, tau, cond, time_emb=None):
         cfg = self.policy.config
         k = 0 if self.calls < cfg.num_init_steps else 1 + (self.calls - cfg.num_init_steps) // cfg.num_inference_steps
         self.calls += 1
@@ -128,7 +128,7 @@ def test_loss_falls_when_overfitting_one_batch():
 
 
 class ZeroDenoiser(nn.Module):
-    def forward(self, sample, tau, cond):
+    def forward(self, sample, tau, cond, time_emb=None):
         return torch.zeros_like(sample)
 
 

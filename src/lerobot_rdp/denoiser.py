@@ -49,8 +49,15 @@ class RollingTransformerDenoiser(nn.Module):
         self.head = nn.Linear(dim_model, action_dim)
         self.n_obs_steps = n_obs_steps
 
-    def forward(self, sample: Tensor, tau: Tensor, cond: Tensor) -> Tensor:
-        tokens = self.action_in(sample) + self.time_embed(tau * self.time_scale)
+    def embed_time(self, tau: Tensor) -> Tensor:
+        """Per-token time embedding ``(B, W, dim_model)``; fixed for a fixed schedule row, so the policy
+        can cache it between calls."""
+        return self.time_embed(tau * self.time_scale)
+
+    def forward(self, sample: Tensor, tau: Tensor, cond: Tensor, time_emb: Tensor | None = None) -> Tensor:
+        if time_emb is None:
+            time_emb = self.embed_time(tau)
+        tokens = self.action_in(sample) + time_emb
         x = torch.cat([self.cond_in(cond), tokens], dim=1) + self.pos_embed
         x = self.encoder(x)
         return self.head(self.norm_out(x[:, self.n_obs_steps :]))

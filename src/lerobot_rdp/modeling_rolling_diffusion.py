@@ -58,10 +58,21 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
             num_init_steps=config.num_init_steps,
             num_train_timesteps=config.num_train_timesteps,
         )
+        self._time_emb_cache: dict[tuple, Tensor] = {}  # survives reset(); see _time_embedding
+        self._time_emb_weights: tuple = ()
         self.reset()
 
     def get_optim_params(self) -> dict:
         return self.parameters()
+
+    def train(self, mode: bool = True) -> RollingDiffusionPolicy:
+        """Also set the convolutions' memory format: channels-last for inference (``eval()``), where
+        oneDNN runs ResNet about 1.5x faster on CPU, and the default layout for training."""
+        super().train(mode)
+        if self.obs_encoder.image_keys and self.config.channels_last_inference:
+            with torch.inference_mode(False):  # real parameters, even if eval() is called under inference_mode
+                self.obs_encoder.to(memory_format=torch.contiguous_format if mode else torch.channels_last)
+        return self
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
@@ -167,10 +178,24 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
         schedule = schedule.to(window.device)
         for tau_from, tau_to in zip(schedule[:-1], schedule[1:], strict=True):
             tau = tau_from.expand(window.shape[0], -1)
-            out = self.denoiser(window, tau, cond)
+            out = self.denoiser(window, tau, cond, self._time_embedding(tau_from, window))
             step = self.scheduler.step(out, tau, tau_to, window)
             window, self.last_prediction = step.prev_sample, step.pred_original_sample
         return window
+
+    def _time_embedding(self, tau_row: Tensor, like: Tensor) -> Tensor | None:
+        """The time embedding ``(1, W, D)`` of one schedule row, cached at inference: the same rows
+        come back every call. The key holds the row's values and the embedding weights' storage and
+        version counters, so training steps, ``load_state_dict`` or ``.to()`` invalidate it."""
+        if self.training or torch.is_grad_enabled() or not hasattr(self.denoiser, "embed_time"):
+            return None  # training, or a stand-in denoiser (tests) that embeds time itself
+        weights = tuple((p.data_ptr(), p._version) for p in self.denoiser.time_embed.parameters())
+        key = (tuple(tau_row.tolist()), like.device, like.dtype)
+        if weights != self._time_emb_weights:
+            self._time_emb_cache, self._time_emb_weights = {}, weights
+        if key not in self._time_emb_cache:
+            self._time_emb_cache[key] = self.denoiser.embed_time(tau_row[None].to(like.dtype))
+        return self._time_emb_cache[key]
 
     # ----------------------------------------------------------------------------------- training
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:

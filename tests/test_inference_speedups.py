@@ -1,0 +1,96 @@
+"""The two inference-only shortcuts change speed, never results: channels-last convolutions in eval
+mode and the cached per-row time embedding."""
+
+from __future__ import annotations
+
+import torch
+from conftest import image_features, keypoint_obs, small_config
+
+from lerobot_rdp import RollingDiffusionPolicy
+
+
+def conv_weights(policy: RollingDiffusionPolicy) -> list[torch.Tensor]:
+    return [p for p in policy.obs_encoder.parameters() if p.ndim == 4]
+
+
+def image_obs(batch_size: int = 2) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    return {"observation.image": torch.rand(batch_size, 3, 96, 96, generator=g),
+            "observation.state": torch.rand(batch_size, 2, generator=g)}
+
+
+def test_convolutions_are_channels_last_only_in_eval_mode(tmp_path):
+    torch.manual_seed(0)
+    policy = RollingDiffusionPolicy(small_config(inputs=image_features(), spatial_softmax_num_keypoints=8))
+    params_before = [id(p) for p in policy.parameters()]
+    policy.eval()
+    assert all(w.is_contiguous(memory_format=torch.channels_last) for w in conv_weights(policy))
+    assert sum(not w.is_contiguous() for w in conv_weights(policy)) > 10  # 1x1 kernels are both layouts
+    policy.train()
+    assert all(w.is_contiguous() for w in conv_weights(policy))
+    # The optimizer keeps pointing at the same parameters.
+    assert [id(p) for p in policy.parameters()] == params_before
+
+    policy.eval()
+    plain = RollingDiffusionPolicy(small_config(inputs=image_features(), spatial_softmax_num_keypoints=8,
+                                                channels_last_inference=False))
+    plain.load_state_dict(policy.state_dict())
+    plain.eval()
+    assert all(w.is_contiguous() for w in conv_weights(plain))
+    with torch.inference_mode():
+        torch.testing.assert_close(policy.obs_encoder(image_obs()), plain.obs_encoder(image_obs()),
+                                   rtol=1e-5, atol=1e-5)
+
+    # Saved in eval mode, the file holds ordinary contiguous tensors and loads back into eval mode.
+    policy.save_pretrained(tmp_path)
+    loaded = RollingDiffusionPolicy.from_pretrained(tmp_path)
+    assert not loaded.training
+    assert all(w.is_contiguous(memory_format=torch.channels_last) for w in conv_weights(loaded))
+    for a, b in zip(policy.state_dict().values(), loaded.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+    # Training after evaluation still works: a loss with gradients on every conv weight.
+    loaded.train()
+    batch = {k: v[:, None].repeat(1, 2, *([1] * (v.ndim - 1))) for k, v in image_obs().items()}
+    batch["action"] = torch.rand(2, loaded.config.horizon, 2) * 2 - 1
+    loss, _ = loaded.forward(batch)
+    loss.backward()
+    assert all(w.grad is not None and w.grad.abs().sum() > 0 for w in conv_weights(loaded))
+
+
+def rollout(policy: RollingDiffusionPolicy, seed: int = 1, calls: int = 6) -> torch.Tensor:
+    policy.reset()
+    torch.manual_seed(seed)
+    with torch.inference_mode():
+        return torch.stack([policy.select_action(keypoint_obs(2, seed=i)) for i in range(calls)])
+
+
+def test_cached_time_embedding_gives_the_uncached_actions(monkeypatch):
+    torch.manual_seed(0)
+    policy = RollingDiffusionPolicy(small_config()).eval()
+    cached = rollout(policy)
+    assert policy._time_emb_cache, "the rolling rows should be cached after a few calls"
+    monkeypatch.setattr(policy, "_time_embedding", lambda *_: None)
+    torch.testing.assert_close(cached, rollout(policy), rtol=1e-6, atol=1e-6)
+
+
+def test_time_embedding_cache_follows_new_weights():
+    torch.manual_seed(0)
+    policy = RollingDiffusionPolicy(small_config()).eval()
+    torch.manual_seed(1)
+    other = RollingDiffusionPolicy(small_config()).eval()
+    rollout(policy)  # fills the cache with the old weights' embeddings
+    policy.load_state_dict(other.state_dict())
+    torch.testing.assert_close(rollout(policy), rollout(other), rtol=1e-6, atol=1e-6)
+
+    # An optimizer step changes the weights in place: the cache must notice that too.
+    policy.train()
+    opt = torch.optim.SGD(policy.parameters(), lr=0.5)
+    batch = {k: v[:, None].repeat(1, 2, 1) for k, v in keypoint_obs(2).items()}
+    batch["action"] = torch.rand(2, policy.config.horizon, 2) * 2 - 1
+    policy.forward(batch)[0].backward()
+    opt.step()
+    policy.eval()
+    other.load_state_dict(policy.state_dict())
+    other._time_emb_cache.clear()
+    torch.testing.assert_close(rollout(policy), rollout(other), rtol=1e-6, atol=1e-6)
