@@ -15,6 +15,7 @@ training run there is reused, never overwritten.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import subprocess
@@ -118,14 +119,18 @@ def main() -> None:
     rdp = args.rdp_checkpoint or train("rdp", [f"--config_path={rdp_cfg}"], data, args, out)
     dp = train("dp_ddim10", DP_ARGS, data, args, out)
 
-    rows = {"RDP (S=1)": evaluate(rdp, "rdp", args, out), "DP DDIM-10": evaluate(dp, "dp", args, out)}
+    # A checkpoint from elsewhere gets its own evaluation folders: a cached result is never another
+    # checkpoint's.
+    tag = "rdp" if args.rdp_checkpoint is None else \
+        "rdp_" + hashlib.sha1(str(args.rdp_checkpoint.resolve()).encode()).hexdigest()[:8]
+    rows = {"RDP (S=1)": evaluate(rdp, tag, args, out), "DP DDIM-10": evaluate(dp, "dp", args, out)}
     sweep = []
     if not args.no_sweep:
         for k_init in args.k_init:
             for s in (1, 2, 4):
                 over = [f"--policy.num_inference_steps={s}", f"--policy.num_init_steps={k_init}"]
                 # One evaluation seed per sweep point keeps the sweep within the CPU budget.
-                res = evaluate(rdp, f"rdp_S{s}_K{k_init}", args, out, over, seeds=args.eval_seeds[:1])
+                res = evaluate(rdp, f"{tag}_S{s}_K{k_init}", args, out, over, seeds=args.eval_seeds[:1])
                 sweep.append({"S": s, "K_init": k_init, "latency_ms_p50": rdp_latency_ms(rdp, s, k_init), **res})
 
     report = {"variant": args.variant, "steps": args.steps, "batch_size": args.batch_size, "seed": args.seed,
