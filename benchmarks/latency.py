@@ -13,7 +13,7 @@ Settings: "image" (Push-T image: observation.image (3, 96, 96) + observation.sta
 "keypoints" (observation.state (2,) + observation.environment_state (16,)); action (2,) in both.
 Policies, all with the same observation encoder (ResNet18 from scratch, GroupNorm, 84x84 centre crop in
 eval, 32 spatial-softmax keypoints) and horizon 16 / n_action_steps 8 / n_obs_steps 2:
-RDP (default config, S = 1 evaluation per action, K_init = 16), DP DDIM-10 and DP DDPM-100 at Push-T
+RDP (S = 1 evaluation per action, K_init = 16, the denoiser of configs/pusht_<setting>.json), DP DDIM-10 and DP DDPM-100 at Push-T
 size (down_dims (512, 1024, 2048)), and DP DDIM-10 with down_dims shrunk until its U-Net has about as
 many parameters as RDP's denoiser ("matched").
 
@@ -64,6 +64,15 @@ SETTINGS: dict[str, dict[str, PolicyFeature]] = {
                   "observation.environment_state": PolicyFeature(FeatureType.ENV, (16,))},
 }
 POLICIES = ["RDP", "DP-DDIM10", "DP-DDPM100", "DP-DDIM10-small"]
+# RDP's denoiser as shipped for each setting (configs/pusht_<setting>.json); the rest is the default.
+ARCH_FIELDS = ("dim_model", "n_heads", "n_layers", "dim_feedforward", "diffusion_step_embed_dim")
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def shipped_architecture(setting: str) -> dict[str, int]:
+    path = CONFIGS / f"pusht_{setting}.json"
+    policy = json.loads(path.read_text())["policy"] if path.exists() else {}
+    return {k: policy[k] for k in ARCH_FIELDS if k in policy}
 OUTPUT = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
 
 
@@ -90,10 +99,10 @@ def n_params(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def make_rdp(features: dict[str, PolicyFeature]) -> tuple[nn.Module, nn.Module]:
+def make_rdp(features: dict[str, PolicyFeature], arch: dict[str, int]) -> tuple[nn.Module, nn.Module]:
     cfg = RollingDiffusionConfig(input_features=features, output_features=OUTPUT, device="cpu",
                                  horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
-                                 **ENCODER)
+                                 **ENCODER, **arch)
     policy = RollingDiffusionPolicy(cfg)
     policy.set_inference_steps(1)  # S = 1 (already the default); K_init stays at the config's 16
     return policy, policy.denoiser
@@ -168,9 +177,10 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     steady = math.ceil(args.calls / N_ACTION_STEPS) * N_ACTION_STEPS  # whole chunks: exact DP NFE/action
     ddpm_steady = args.dp_ddpm_chunks * N_ACTION_STEPS
     torch.manual_seed(args.seed)
-    rdp, rdp_den = make_rdp(feats)
+    rdp, rdp_den = make_rdp(feats, shipped_architecture(setting))
     dims = matched_down_dims(feats, n_params(rdp_den))
-    rdp_desc = f"S={rdp.config.num_inference_steps}, K_init={rdp.config.num_init_steps}"
+    rdp_desc = (f"S={rdp.config.num_inference_steps}, K_init={rdp.config.num_init_steps}, "
+                f"{rdp.config.n_layers}x{rdp.config.dim_model} transformer")
     small_desc = f"down_dims ({','.join(map(str, dims))})"
     specs = [  # name, description, builder, warm-up calls, steady calls
         ("RDP", rdp_desc, lambda: (rdp, rdp_den), args.warmup, steady),
