@@ -118,6 +118,8 @@ def make_dp(features: dict[str, PolicyFeature], scheduler: str, steps: int,
     policy = DiffusionPolicy(cfg)
     if hasattr(policy.diffusion, "rgb_encoder"):  # the same conv layout as RDP's eval mode
         policy.diffusion.rgb_encoder.to(memory_format=torch.channels_last)
+        policy.diffusion.rgb_encoder.register_forward_pre_hook(
+            lambda _, args: (args[0].contiguous(memory_format=torch.channels_last), *args[1:]))
     return policy, policy.diffusion.unet
 
 

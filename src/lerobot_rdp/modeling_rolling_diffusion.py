@@ -65,14 +65,6 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
     def get_optim_params(self) -> dict:
         return self.parameters()
 
-    def train(self, mode: bool = True) -> RollingDiffusionPolicy:
-        """Also set the convolutions' memory format: channels-last for inference (``eval()``), where
-        oneDNN runs ResNet about 1.5x faster on CPU, and the default layout for training."""
-        super().train(mode)
-        if self.obs_encoder.image_keys and self.config.channels_last_inference:
-            with torch.inference_mode(False):  # real parameters, even if eval() is called under inference_mode
-                self.obs_encoder.to(memory_format=torch.contiguous_format if mode else torch.channels_last)
-        return self
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):

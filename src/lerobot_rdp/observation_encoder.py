@@ -28,10 +28,21 @@ class RollingObservationEncoder(nn.Module):
         if self.use_env_state:
             self.feature_dim += config.env_state_feature.shape[0]
         self.separate_encoders = config.use_separate_rgb_encoder_per_camera
+        self.channels_last_inference = config.channels_last_inference
         if self.image_keys:
             n_enc = len(self.image_keys) if self.separate_encoders else 1
             self.rgb_encoder = nn.ModuleList([DiffusionRgbEncoder(config) for _ in range(n_enc)])
             self.feature_dim += self.rgb_encoder[0].feature_dim * len(self.image_keys)
+
+    def train(self, mode: bool = True) -> RollingObservationEncoder:
+        """Channels-last convolutions for inference (``eval()``): oneDNN runs the ResNet about 10% faster
+        on CPU in that layout (interleaved A/B on the 2-core VM). Training keeps the default layout, so
+        saved weights are ordinary tensors."""
+        super().train(mode)
+        if self.image_keys and self.channels_last_inference:
+            with torch.inference_mode(False):  # real parameters, even if eval() is called under inference_mode
+                self.rgb_encoder.to(memory_format=torch.contiguous_format if mode else torch.channels_last)
+        return self
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """Features of frames with any leading dims: inputs ``(*lead, D)`` / ``(*lead, C, H, W)``,
@@ -42,6 +53,8 @@ class RollingObservationEncoder(nn.Module):
         if self.image_keys:
             lead = batch[self.image_keys[0]].shape[:-3]
             images = [batch[k].flatten(0, len(lead) - 1) for k in self.image_keys]
+            if self.channels_last_inference and not self.training:  # the weights' layout (see train)
+                images = [x.contiguous(memory_format=torch.channels_last) for x in images]
             if self.separate_encoders:
                 img = [enc(x) for enc, x in zip(self.rgb_encoder, images, strict=True)]
             else:  # one shared encoder: one batched pass over all cameras
