@@ -13,12 +13,13 @@ Settings: "image" (Push-T image: observation.image (3, 96, 96) + observation.sta
 "keypoints" (observation.state (2,) + observation.environment_state (16,)); action (2,) in both.
 Policies, all with the same observation encoder (ResNet18 from scratch, GroupNorm, 84x84 centre crop in
 eval, 32 spatial-softmax keypoints) and horizon 16 / n_action_steps 8 / n_obs_steps 2:
-RDP (S = 1 evaluation per action, K_init = 16, the denoiser of configs/pusht_<setting>.json), DP DDIM-10 and DP DDPM-100 at Push-T
-size (down_dims (512, 1024, 2048)), and DP DDIM-10 with down_dims shrunk until its U-Net has about as
-many parameters as RDP's denoiser ("matched").
+RDP (S = 1 evaluation per action, K_init = 16, the denoiser of configs/pusht_<setting>.json), DP
+DDIM-10 and DP DDPM-100 at Push-T size (down_dims (512, 1024, 2048)), and DP DDIM-10 with down_dims
+shrunk until its U-Net has about as many parameters as RDP's denoiser ("matched"). The encoder's
+convolutions run channels-last in every policy (RDP does so in eval mode; the benchmark converts DP's
+encoder the same way).
 
-The encoder's convolutions run channels-last in every policy (RDP does so in eval mode; the benchmark
-converts DP's encoder the same way). Measured per policy: network evaluations (NFE) per action, counted by a forward hook on the denoiser
+Measured per policy: network evaluations (NFE) per action, counted by a forward hook on the denoiser
 (RDP: ``policy.denoiser``; DP: ``policy.diffusion.unet``); ``select_action`` latency p50 / p99 / max
 over the steady-state calls; mean compute per action; the first call after ``reset()`` (RDP's one-off
 init phase) separately; parameter counts. Protocol: random weights (seeded), eval(), inference_mode,
@@ -64,6 +65,7 @@ SETTINGS: dict[str, dict[str, PolicyFeature]] = {
                   "observation.environment_state": PolicyFeature(FeatureType.ENV, (16,))},
 }
 POLICIES = ["RDP", "DP-DDIM10", "DP-DDPM100", "DP-DDIM10-small"]
+OUTPUT = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
 # RDP's denoiser as shipped for each setting (configs/pusht_<setting>.json); the rest is the default.
 ARCH_FIELDS = ("dim_model", "n_heads", "n_layers", "dim_feedforward", "diffusion_step_embed_dim")
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -73,7 +75,6 @@ def shipped_architecture(setting: str) -> dict[str, int]:
     path = CONFIGS / f"pusht_{setting}.json"
     policy = json.loads(path.read_text())["policy"] if path.exists() else {}
     return {k: policy[k] for k in ARCH_FIELDS if k in policy}
-OUTPUT = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
 
 
 @dataclass

@@ -1,15 +1,15 @@
 """Push-T score at equal training budget: RDP against LeRobot's DiffusionPolicy (DDIM-10).
 
     python benchmarks/pusht_quality.py                      # keypoints, 5,000 steps each (CPU: ~70 min)
-    python benchmarks/pusht_quality.py --variant image --steps 500
+    python benchmarks/pusht_quality.py --variant image --steps 400 --batch-size 32 --no-sweep  # ~45 min
     python benchmarks/pusht_quality.py --rdp-checkpoint PATH  # reuse an RDP run of the same budget
 
 Both policies are trained with `lerobot-train` on the same imported Push-T data with the same steps,
 batch size, seed and observation encoder, then evaluated with `lerobot-eval` on gym-pusht: the same
 `--episodes` per evaluation seed, for each of `--eval-seeds`. It prints avg_max_reward and pc_success
 (mean and spread over seeds), then sweeps RDP's inference knobs without retraining (S in {1, 2, 4},
-two K_init, on the first evaluation seed) against their measured per-call latency. Runs go under outputs/quality/; a finished
-training run there is reused, never overwritten.
+two K_init, on the first evaluation seed) against their measured per-call latency. Runs go under
+outputs/quality/; a finished training run there is reused, never overwritten.
 """
 
 from __future__ import annotations

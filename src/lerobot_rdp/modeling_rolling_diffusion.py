@@ -65,7 +65,6 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
     def get_optim_params(self) -> dict:
         return self.parameters()
 
-
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
         """LeRobot's loader, with clear errors for another policy type's checkpoint, an unknown

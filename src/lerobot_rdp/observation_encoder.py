@@ -40,7 +40,8 @@ class RollingObservationEncoder(nn.Module):
         saved weights are ordinary tensors."""
         super().train(mode)
         if self.image_keys and self.channels_last_inference:
-            with torch.inference_mode(False):  # real parameters, even if eval() is called under inference_mode
+            # inference_mode(False): real parameters, even if eval() is called under inference_mode.
+            with torch.inference_mode(False):
                 self.rgb_encoder.to(memory_format=torch.contiguous_format if mode else torch.channels_last)
         return self
 
