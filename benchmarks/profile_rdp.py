@@ -1,14 +1,18 @@
-"""Where an RDP call's time goes, and what the channels-last encoder buys, on this machine.
+"""Where an RDP call's time goes, and what each inference shortcut buys, on this machine.
 
     python benchmarks/profile_rdp.py [--calls 240] [--threads 2]
 
-Two tables, each measured side by side in one run (the VM's speed drifts between runs):
+Each A/B table is measured side by side in one run, calls interleaved in rounds (the VM's speed drifts
+between runs), with the same weights on both sides:
 
 1. Image encoder, channels-last (``channels_last_inference=true``, the default) against the default
-   layout: the same weights, calls interleaved in rounds, p50 / p99 ms of ``obs_encoder`` at batch 1.
-2. Keypoints ``select_action`` under the torch profiler: total CPU time per call and the share spent
-   inside the transformer layers (``aten::_transformer_encoder_layer_fwd``), for the shipped 4-layer
-   denoiser and a 2-layer one.
+   layout: p50 / p99 ms of ``obs_encoder`` at batch 1.
+2. Keypoints ``select_action`` with the transformer layers' fused op called directly (the default at
+   inference) against the ``nn.TransformerEncoder`` modules, which check ~20 conditions in Python
+   before calling that same op.
+3. Keypoints ``select_action`` under the torch profiler: CPU time per call and the share spent inside
+   the transformer layers (``aten::_transformer_encoder_layer_fwd``), for the shipped 4-layer denoiser
+   and a 2-layer one.
 
 Random weights, normalised random observations, ``inference_mode``, the settings of latency.py.
 """
@@ -17,6 +21,8 @@ from __future__ import annotations
 
 import argparse
 import time
+import types
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -33,22 +39,58 @@ def make(setting: str, **overrides) -> RollingDiffusionPolicy:
     return RollingDiffusionPolicy(cfg).eval()
 
 
-def encoder_ab(calls: int, rounds: int = 6) -> dict[str, np.ndarray]:
-    policies = {"channels-last": make("image"), "default layout": make("image", channels_last_inference=False)}
-    policies["default layout"].load_state_dict(policies["channels-last"].state_dict())
-    times = {name: [] for name in policies}
+def interleaved(fns: dict[str, Callable[[], object]], calls: int, rounds: int = 6) -> dict[str, np.ndarray]:
+    """Per-call ms of each function, ``calls`` each, alternating in ``rounds`` blocks after a warm-up."""
+    times = {name: [] for name in fns}
     with torch.inference_mode():
-        for p in policies.values():  # warm-up
+        for fn in fns.values():
             for _ in range(5):
-                p.obs_encoder(random_observation(SETTINGS["image"]))
+                fn()
         for _ in range(rounds):
-            for name, p in policies.items():
+            for name, fn in fns.items():
                 for _ in range(calls // rounds):
-                    obs = random_observation(SETTINGS["image"])
                     t0 = time.perf_counter()
-                    p.obs_encoder(obs)
+                    fn()
                     times[name].append((time.perf_counter() - t0) * 1e3)
     return {k: np.asarray(v) for k, v in times.items()}
+
+
+def print_ab(title: str, times: dict[str, np.ndarray], base: str) -> None:
+    ref = np.median(times[base])
+    print(f"\n{title}")
+    print(f"{'':<24} {'p50 ms':>8} {'p99 ms':>8} {'p50 vs ' + base:>{9 + len(base)}}")
+    for name, t in times.items():
+        print(f"{name:<24} {np.median(t):>8.3f} {np.percentile(t, 99):>8.3f} {np.median(t) / ref:>{8 + len(base)}.2f}x")
+
+
+def select_action_fn(policy: RollingDiffusionPolicy, setting: str) -> Callable[[], object]:
+    obs = [random_observation(SETTINGS[setting]) for _ in range(16)]
+    count = iter(range(10**9))
+    return lambda: policy.select_action(obs[next(count) % len(obs)])
+
+
+def module_path_forward(self, sample, tau, cond, time_emb=None):
+    """The denoiser's forward through ``nn.TransformerEncoder`` (what training runs)."""
+    if time_emb is None:
+        time_emb = self.embed_time(tau)
+    x = torch.cat([self.cond_in(cond), self.action_in(sample) + time_emb], dim=1) + self.pos_embed
+    return self.head(self.norm_out(self.encoder(x)[:, self.n_obs_steps:]))
+
+
+def encoder_ab(calls: int) -> dict[str, np.ndarray]:
+    policies = {"channels-last": make("image"), "default layout": make("image", channels_last_inference=False)}
+    policies["default layout"].load_state_dict(policies["channels-last"].state_dict())
+    obs = [random_observation(SETTINGS["image"]) for _ in range(16)]
+    fns = {name: (lambda p=p, i=iter(range(10**9)): p.obs_encoder(obs[next(i) % 16])) for name, p in policies.items()}
+    return interleaved(fns, calls)
+
+
+def fused_ab(calls: int) -> dict[str, np.ndarray]:
+    fused, module = make("keypoints"), make("keypoints")
+    module.load_state_dict(fused.state_dict())
+    module.denoiser.forward = types.MethodType(module_path_forward, module.denoiser)
+    return interleaved({"fused layer op": select_action_fn(fused, "keypoints"),
+                        "nn.TransformerEncoder": select_action_fn(module, "keypoints")}, calls)
 
 
 def layer_share(n_layers: int, calls: int) -> tuple[float, float]:
@@ -73,15 +115,11 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    print(f"batch 1, {args.threads} threads, {args.calls} calls per row, interleaved")
 
-    times = encoder_ab(args.calls)
-    base = np.median(times["default layout"])
-    print(f"image obs_encoder, batch 1, {args.threads} threads, interleaved")
-    print(f"{'layout':<16} {'p50 ms':>8} {'p99 ms':>8} {'p50 vs default':>15}")
-    for name, t in times.items():
-        print(f"{name:<16} {np.median(t):>8.2f} {np.percentile(t, 99):>8.2f} {np.median(t) / base:>14.2f}x")
-
-    print(f"\nkeypoints select_action under the torch profiler, {args.calls // 2} calls")
+    print_ab("1. image obs_encoder: convolution layout", encoder_ab(args.calls), "default layout")
+    print_ab("2. keypoints select_action: transformer layers", fused_ab(args.calls), "nn.TransformerEncoder")
+    print(f"\n3. keypoints select_action under the torch profiler, {args.calls // 2} calls")
     print(f"{'denoiser':<12} {'CPU ms/call':>12} {'in layers':>10} {'ms/layer':>9} {'rest ms':>8}")
     for n_layers in (4, 2):
         ms, share = layer_share(n_layers, args.calls // 2)

@@ -1,5 +1,5 @@
-"""The two inference-only shortcuts change speed, never results: channels-last convolutions in eval
-mode and the cached per-row time embedding."""
+"""The inference-only shortcuts change speed, never results: channels-last convolutions in eval mode,
+the cached per-row time embedding, and the transformer layers' fused op."""
 
 from __future__ import annotations
 
@@ -94,3 +94,29 @@ def test_time_embedding_cache_follows_new_weights():
     other.load_state_dict(policy.state_dict())
     other._time_emb_cache.clear()
     torch.testing.assert_close(rollout(policy), rollout(other), rtol=1e-6, atol=1e-6)
+
+
+def test_fused_layers_give_the_module_path_and_training_keeps_it():
+    torch.manual_seed(0)
+    policy = RollingDiffusionPolicy(small_config(dropout=0.1)).eval()
+    den = policy.denoiser
+    x, tau = torch.randn(3, 8, 2), torch.rand(3, 8)
+    cond = torch.randn(3, policy.config.n_obs_steps, policy.obs_encoder.feature_dim)
+    calls = []
+    hooks = [layer.register_forward_hook(lambda *_: calls.append(1)) for layer in den.encoder.layers]
+    with torch.inference_mode():
+        fused = den(x, tau, cond)
+    assert not calls, "at inference the layers' op is called directly, not through the modules"
+    with torch.enable_grad():  # grad on: the modules' own path (eval, so dropout is off)
+        module = den(x, tau, cond)
+    assert len(calls) == len(den.encoder.layers)
+    torch.testing.assert_close(fused, module.detach(), rtol=1e-6, atol=1e-6)
+    for h in hooks:
+        h.remove()
+    # Training runs the modules (dropout on): two passes differ, and gradients reach every layer.
+    policy.train()
+    out = den(x, tau, cond)
+    assert not torch.equal(out, den(x, tau, cond))
+    out.sum().backward()
+    assert all(p.grad is not None for p in den.encoder.parameters())
+

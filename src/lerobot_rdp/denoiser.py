@@ -59,5 +59,23 @@ class RollingTransformerDenoiser(nn.Module):
             time_emb = self.embed_time(tau)
         tokens = self.action_in(sample) + time_emb
         x = torch.cat([self.cond_in(cond), tokens], dim=1) + self.pos_embed
-        x = self.encoder(x)
+        if self.training or torch.is_grad_enabled():
+            x = self.encoder(x)
+        else:
+            for layer in self.encoder.layers:
+                x = _fused_layer(layer, x)
         return self.head(self.norm_out(x[:, self.n_obs_steps :]))
+
+
+def _fused_layer(layer: nn.TransformerEncoderLayer, x: Tensor) -> Tensor:
+    """The op ``nn.TransformerEncoderLayer`` itself dispatches to at inference (its "fast path"),
+    called without the ~20 Python checks in front of it: they cost ~65 us a layer on the 2-core VM,
+    a quarter of the layer (benchmarks/profile_rdp.py). The checks hold by construction here: eval
+    mode, no grad, no mask, batch-first, norm-first, GELU, self-attention with one packed projection."""
+    attn = layer.self_attn
+    return torch._transformer_encoder_layer_fwd(
+        x, attn.embed_dim, attn.num_heads, attn.in_proj_weight, attn.in_proj_bias,
+        attn.out_proj.weight, attn.out_proj.bias, True, True, layer.norm1.eps,
+        layer.norm1.weight, layer.norm1.bias, layer.norm2.weight, layer.norm2.bias,
+        layer.linear1.weight, layer.linear1.bias, layer.linear2.weight, layer.linear2.bias, None, None,
+    )
