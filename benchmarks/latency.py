@@ -3,7 +3,7 @@
 Run (from the repository root, in the project's venv)::
 
     python benchmarks/latency.py [--settings image keypoints] [--calls 400] [--threads 2] \
-        [--dp-ddpm-chunks 3] [--out-dir benchmarks/results]
+        [--dp-ddpm-chunks 3] [--rate HZ] [--out-dir benchmarks/results]
     # quick smoke test: --calls 24 --dp-ddpm-chunks 1 (--warmup N and --policies ... trim it further)
 
 Time it on a quiet machine: with --threads equal to the free cores, any other busy process makes
@@ -25,7 +25,10 @@ over the steady-state calls; mean compute per action; the first call after ``res
 init phase) separately; parameter counts. Protocol: random weights (seeded), eval(), inference_mode,
 B = 1, ``--threads`` torch threads, cpu; reset + warm-up calls, then reset again and time every call.
 Normalised random observations go straight into ``select_action`` (LeRobot's processors are skipped:
-they cost the same for every policy). Writes OUT_DIR/latency_<setting>.json (raw per-call latencies
+they cost the same for every policy). By default the calls run back to back; ``--rate HZ`` paces them
+like a control loop (sleep until the next tick, as ``lerobot-rollout`` does at ``--fps``), which lets the
+CPU idle between calls and is slower on a VM: results then go to ``*_<HZ>hz.json`` / ``.png`` (and
+``--threads`` other than 2 adds ``_<N>thr``). Writes OUT_DIR/latency_<setting>.json (raw per-call latencies
 included) and OUT_DIR/latency.png.
 """
 
@@ -145,31 +148,35 @@ def random_observation(features: dict[str, PolicyFeature]) -> dict[str, Tensor]:
 
 
 def timed_calls(policy: nn.Module, counter: list[int], features: dict[str, PolicyFeature], n: int,
-                bar: tqdm) -> tuple[list[float], list[int]]:
-    """``n`` select_action calls; per-call wall time (ms) and network evaluations."""
+                bar: tqdm, period: float = 0.0) -> tuple[list[float], list[int]]:
+    """``n`` select_action calls; per-call wall time (ms) and network evaluations. ``period`` > 0: one
+    call per tick, sleeping out the rest of it (an overrun starts the next tick at once)."""
     times, nfes = [], []
     for _ in range(n):
         obs = random_observation(features)
         before = counter[0]
         start = time.perf_counter()
         policy.select_action(obs)
-        times.append((time.perf_counter() - start) * 1e3)
+        end = time.perf_counter()
+        times.append((end - start) * 1e3)
         nfes.append(counter[0] - before)
         bar.update(1)
+        if period > 0 and end - start < period:
+            time.sleep(period - (end - start))
     return times, nfes
 
 
 def benchmark(name: str, description: str, policy: nn.Module, denoiser: nn.Module,
-              features: dict[str, PolicyFeature], warmup: int, steady: int) -> Result:
+              features: dict[str, PolicyFeature], warmup: int, steady: int, period: float = 0.0) -> Result:
     policy.eval()
     counter = [0]
     hook = denoiser.register_forward_hook(lambda *_: counter.__setitem__(0, counter[0] + 1))
     with torch.inference_mode(), tqdm(total=warmup + 1 + steady, desc=f"{name:>14}", leave=False) as bar:
         policy.reset()
-        warm_ms, _ = timed_calls(policy, counter, features, warmup, bar)
+        warm_ms, _ = timed_calls(policy, counter, features, warmup, bar, period)
         policy.reset()
-        first_ms, first_nfe = timed_calls(policy, counter, features, 1, bar)
-        steady_ms, steady_nfe = timed_calls(policy, counter, features, steady, bar)
+        first_ms, first_nfe = timed_calls(policy, counter, features, 1, bar, period)
+        steady_ms, steady_nfe = timed_calls(policy, counter, features, steady, bar, period)
     hook.remove()
     return Result(name, description, n_params(policy), n_params(denoiser), first_ms[0], first_nfe[0],
                   steady_ms, steady_nfe, warm_ms, round(os.getloadavg()[0], 2))
@@ -196,19 +203,23 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     for name, desc, build, warm, n in [s for s in specs if s[0] == "RDP" or s[0] in args.policies]:
         torch.manual_seed(args.seed)
         policy, den = build()
-        results.append(benchmark(name, desc, policy, den, feats, warm, n))
+        results.append(benchmark(name, desc, policy, den, feats, warm, n, 1.0 / args.rate if args.rate else 0.0))
         del policy, den
     names = [r.name for r in results]
     notes = [
         f"steady = {steady} calls after the first call following reset() (--calls rounded up to whole "
         f"{N_ACTION_STEPS}-action chunks), after {args.warmup} warm-up calls and a second reset().",
         "first call: RDP runs its init phase (K_init evaluations) once per episode; DP computes a chunk.",
-        f"DP-DDIM10-small: down_dims {dims} = closest U-Net size to RDP's denoiser (multiples of "
-        "n_groups = 8); the observation encoder is identical, so totals differ by the denoisers only.",
         "random weights, B = 1, processors skipped (normalised random observations into select_action).",
+        (f"paced at {args.rate:g} Hz: one call per {1e3 / args.rate:.0f} ms tick, sleeping in between (slower "
+         "than back to back: the CPU idles between calls)." if args.rate else
+         "calls back to back (--rate HZ paces them like a control loop)."),
         "the ResNet's convolutions run channels-last in every policy (RDP's eval-mode default, applied to "
         "DP's encoder by this benchmark).",
     ]
+    if "DP-DDIM10-small" in names:
+        notes.append(f"DP-DDIM10-small: down_dims {dims} = closest U-Net size to RDP's denoiser (multiples of "
+                     "n_groups = 8); the observation encoder is identical, so totals differ by the denoisers only.")
     if "DP-DDPM100" in names:
         notes.append(f"DP-DDPM100: only {ddpm_steady} steady calls ({args.dp_ddpm_chunks} chunk(s), "
                      f"~10 s each at Push-T size on 2 cores) and {min(args.warmup, 1)} warm-up call.")
@@ -218,16 +229,22 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     return results, notes
 
 
-def format_table(results: list[Result]) -> str:
+def late_fraction(r: Result, period_ms: float) -> float:
+    """Share of steady calls that overrun a control tick of ``period_ms``."""
+    return float(np.mean(np.asarray(r.steady_ms) > period_ms))
+
+
+def format_table(results: list[Result], period_ms: float = 0.0) -> str:
     ref = results[0].stat("p99")
     header = ["policy", "config", "params", "denoiser", "NFE/act", "1st NFE", "1st ms", "p50 ms", "p99 ms",
-              "max ms", "mean ms/act", "p99/RDP p99", "max/RDP p99"]
+              "max ms", "mean ms/act", "p99/RDP p99", "max/RDP p99"] + (["calls > tick"] if period_ms else [])
     rows = [header] + [
         [r.name, r.description, f"{r.params / 1e6:.2f}M", f"{r.denoiser_params / 1e6:.2f}M",
          f"{r.stat('nfe'):.3g}",
          str(r.first_call_nfe), f"{r.first_call_ms:.1f}", f"{r.stat('p50'):.2f}", f"{r.stat('p99'):.2f}",
          f"{r.stat('max'):.1f}", f"{r.stat('mean'):.2f}", f"{r.stat('p99') / ref:.1f}x",
-         f"{r.stat('max') / ref:.1f}x"] for r in results]
+         f"{r.stat('max') / ref:.1f}x"] + ([f"{late_fraction(r, period_ms):.1%}"] if period_ms else [])
+        for r in results]
     widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
     lines = ["  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
              for row in rows]
@@ -260,7 +277,7 @@ def machine_info(threads: int) -> dict[str, str | int | float]:
             "threads": threads, "python": platform.python_version()}
 
 
-def plot(all_results: dict[str, list[Result]], path: Path) -> None:
+def plot(all_results: dict[str, list[Result]], path: Path, pacing: str) -> None:
     fig, axes = plt.subplots(len(all_results), 2, figsize=(13, 4.2 * len(all_results)), squeeze=False)
     for (setting, results), (ax_t, ax_c) in zip(all_results.items(), axes):
         for r in results:
@@ -268,7 +285,7 @@ def plot(all_results: dict[str, list[Result]], path: Path) -> None:
             ax_t.plot(np.arange(1, len(r.steady_ms) + 1), r.steady_ms, lw=0.9, label=r.name)
             ax_c.step(x, np.arange(1, len(x) + 1) / len(x), where="post", label=r.name)
         ax_t.set(yscale="log", xlabel="steady-state call index (after the first call)",
-                 ylabel="select_action latency (ms)", title=f"{setting}: per-call latency")
+                 ylabel="select_action latency (ms)", title=f"{setting}: per-call latency ({pacing})")
         ax_c.set(xscale="log", xlabel="select_action latency (ms)", ylabel="fraction of calls",
                  title=f"{setting}: latency CDF")
         for ax in (ax_t, ax_c):
@@ -288,9 +305,14 @@ def parse_args() -> argparse.Namespace:
                    help="policies to time; RDP (the reference of the ratios) always runs")
     p.add_argument("--dp-ddpm-chunks", type=int, default=3, help="steady chunks timed for DP-DDPM100")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--rate", type=float, default=0.0,
+                   help="pace the calls at this many Hz, like a control loop (default: back to back)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=Path("benchmarks/results"))
-    return p.parse_args()
+    args = p.parse_args()
+    if args.rate < 0:
+        p.error(f"--rate must be >= 0 Hz (0: back to back), got {args.rate}")
+    return args
 
 
 def main() -> None:
@@ -304,22 +326,26 @@ def main() -> None:
               "--threads equal to the free cores, OpenMP threads wait on each other and calls can run ~50x "
               "slower. Time on a quiet machine.")
     all_results, all_ok = {}, True
+    # Paced or other-thread-count runs never overwrite the default (back to back, 2 threads) results.
+    suffix = (f"_{args.rate:g}hz" if args.rate else "") + (f"_{args.threads}thr" if args.threads != 2 else "")
     for setting in args.settings:
         results, notes = run_setting(setting, args)
         all_results[setting] = results
         checks = check_targets(setting, results)
         all_ok &= all(ok for _, ok in checks)
-        print(f"\n== {setting} ==\n{format_table(results)}")
+        period_ms = 1e3 / args.rate if args.rate else 0.0
+        print(f"\n== {setting} ==\n{format_table(results, period_ms)}")
         print("\n".join(f"  note: {n}" for n in notes))
         print("\n".join(f"  {'PASS' if ok else 'FAIL'}: {msg}" for msg, ok in checks))
         payload = {"setting": setting, "machine": info, "args": {k: str(v) for k, v in vars(args).items()},
                    "notes": notes, "checks": [{"check": m, "pass": ok} for m, ok in checks],
                    "policies": [asdict(r) | {k: r.stat(k) for k in ("p50", "p99", "max", "mean", "nfe")}
+                                | ({"late_fraction": late_fraction(r, period_ms)} if period_ms else {})
                                 for r in results]}
-        (args.out_dir / f"latency_{setting}.json").write_text(json.dumps(payload, indent=1))
-    plot(all_results, args.out_dir / "latency.png")
-    print(f"\nwrote {args.out_dir}/latency_<setting>.json and {args.out_dir / 'latency.png'}; "
-          f"all targets {'PASS' if all_ok else 'FAIL'}")
+        (args.out_dir / f"latency_{setting}{suffix}.json").write_text(json.dumps(payload, indent=1))
+    plot(all_results, args.out_dir / f"latency{suffix}.png", f"paced at {args.rate:g} Hz" if args.rate else "back to back")
+    print(f"\nwrote {args.out_dir}/latency_<setting>{suffix}.json and {args.out_dir}/latency{suffix}.png; "
+          f"{'all targets PASS' if all_ok else 'some targets FAIL'}")
 
 
 if __name__ == "__main__":

@@ -71,7 +71,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     use_group_norm: bool = True
     spatial_softmax_num_keypoints: int = 32
     use_separate_rgb_encoder_per_camera: bool = False
-    # In eval mode the convolutions run in channels-last memory format: 11-17% faster on CPU
+    # In eval mode the convolutions run in channels-last memory format: 11-19% faster on CPU
     # (oneDNN). Training always runs in the default layout; saved weights are always contiguous.
     channels_last_inference: bool = True
 

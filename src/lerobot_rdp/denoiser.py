@@ -69,9 +69,9 @@ class RollingTransformerDenoiser(nn.Module):
 
 def _fused_layer(layer: nn.TransformerEncoderLayer, x: Tensor) -> Tensor:
     """The op ``nn.TransformerEncoderLayer`` itself dispatches to at inference (its "fast path"),
-    called without the ~20 Python checks in front of it: they cost ~65 us a layer on the 2-core VM,
-    a quarter of the layer (benchmarks/profile_rdp.py). The checks hold by construction here: eval
-    mode, no grad, no mask, batch-first, norm-first, GELU, self-attention with one packed projection."""
+    called without the ~20 Python checks in front of it: skipping them takes 15-17% off a keypoints
+    ``select_action`` on the 2-core VM (benchmarks/profile_rdp.py). The checks hold by construction
+    here: eval mode, no grad, no mask, batch-first, norm-first, GELU, one packed QKV projection."""
     attn = layer.self_attn
     return torch._transformer_encoder_layer_fwd(
         x, attn.embed_dim, attn.num_heads, attn.in_proj_weight, attn.in_proj_bias,

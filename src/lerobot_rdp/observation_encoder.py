@@ -35,7 +35,7 @@ class RollingObservationEncoder(nn.Module):
             self.feature_dim += self.rgb_encoder[0].feature_dim * len(self.image_keys)
 
     def train(self, mode: bool = True) -> RollingObservationEncoder:
-        """Channels-last convolutions for inference (``eval()``): oneDNN runs the ResNet 11-17% faster
+        """Channels-last convolutions for inference (``eval()``): oneDNN runs the ResNet 11-19% faster
         on CPU in that layout (benchmarks/profile_rdp.py on the 2-core VM). Training keeps the default layout, so
         saved weights are ordinary tensors."""
         super().train(mode)
