@@ -28,7 +28,7 @@ Normalised random observations go straight into ``select_action`` (LeRobot's pro
 they cost the same for every policy). By default the calls run back to back; ``--rate HZ`` paces them
 like a control loop (sleep until the next tick, as ``lerobot-rollout`` does at ``--fps``), which lets the
 CPU idle between calls and is slower on a VM: results then go to ``*_<HZ>hz.json`` / ``.png`` (and
-``--threads`` other than 2 adds ``_<N>thr``). Writes OUT_DIR/latency_<setting>.json (raw per-call latencies
+``--threads`` other than 2 adds ``_<N>thr``; a plot of one setting is named after it). Writes OUT_DIR/latency_<setting>.json (raw per-call latencies
 included) and OUT_DIR/latency.png.
 """
 
@@ -343,8 +343,12 @@ def main() -> None:
                                 | ({"late_fraction": late_fraction(r, period_ms)} if period_ms else {})
                                 for r in results]}
         (args.out_dir / f"latency_{setting}{suffix}.json").write_text(json.dumps(payload, indent=1))
-    plot(all_results, args.out_dir / f"latency{suffix}.png", f"paced at {args.rate:g} Hz" if args.rate else "back to back")
-    print(f"\nwrote {args.out_dir}/latency_<setting>{suffix}.json and {args.out_dir}/latency{suffix}.png; "
+    # The plot covers this run's settings: a run of fewer settings names them, so it never replaces
+    # the plot of a full run.
+    tag = "" if set(args.settings) == set(SETTINGS) else "_" + "_".join(sorted(set(args.settings)))
+    png = args.out_dir / f"latency{tag}{suffix}.png"
+    plot(all_results, png, f"paced at {args.rate:g} Hz" if args.rate else "back to back")
+    print(f"\nwrote {args.out_dir}/latency_<setting>{suffix}.json and {png}; "
           f"{'all targets PASS' if all_ok else 'some targets FAIL'}")
 
 
