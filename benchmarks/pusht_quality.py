@@ -136,7 +136,9 @@ def main() -> None:
     report = {"variant": args.variant, "steps": args.steps, "batch_size": args.batch_size, "seed": args.seed,
               "eval_seeds": args.eval_seeds, "episodes_per_seed": args.episodes, "policies": rows, "sweep": sweep,
               "date": time.strftime("%Y-%m-%d"), "rdp_checkpoint": str(rdp), "dp_checkpoint": str(dp)}
-    (out / "quality.json").write_text(json.dumps(report, indent=2))
+    # Named by the RDP tag too, so scoring another checkpoint never replaces the shipped config's report.
+    report_path = out / ("quality.json" if tag == "rdp" else f"quality_{tag}.json")
+    report_path.write_text(json.dumps(report, indent=2))
 
     print(f"\nPush-T {args.variant}, {args.steps} steps x batch {args.batch_size}, seed {args.seed}; "
           f"{args.episodes} episodes x eval seeds {args.eval_seeds}")
@@ -151,7 +153,7 @@ def main() -> None:
         for r in sweep:
             print(f"{r['S']:>3} {r['K_init']:>7} {r['latency_ms_p50']:>8.2f} {r['avg_max_reward']:>15.3f} "
                   f"{r['pc_success']:>11.1f}")
-    print(f"\nwrote {out / 'quality.json'}")
+    print(f"\nwrote {report_path}")
 
 
 if __name__ == "__main__":
