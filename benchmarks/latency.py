@@ -27,9 +27,9 @@ B = 1, ``--threads`` torch threads, cpu; reset + warm-up calls, then reset again
 Normalised random observations go straight into ``select_action`` (LeRobot's processors are skipped:
 they cost the same for every policy). By default the calls run back to back; ``--rate HZ`` paces them
 like a control loop (sleep until the next tick, as ``lerobot-rollout`` does at ``--fps``), which lets the
-CPU idle between calls and is slower on a VM: results then go to ``*_<HZ>hz.json`` / ``.png`` (and
-``--threads`` other than 2 adds ``_<N>thr``; a plot of one setting is named after it). Writes OUT_DIR/latency_<setting>.json (raw per-call latencies
-included) and OUT_DIR/latency.png.
+CPU idle between calls and is slower on a VM. Writes OUT_DIR/latency_<setting>.json (raw per-call
+latencies included) and OUT_DIR/latency.png; a paced run adds ``_<HZ>hz`` to the names, ``--threads``
+other than 2 adds ``_<N>thr``, and a plot of one setting is named after it.
 """
 
 from __future__ import annotations
@@ -203,7 +203,7 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     for name, desc, build, warm, n in [s for s in specs if s[0] == "RDP" or s[0] in args.policies]:
         torch.manual_seed(args.seed)
         policy, den = build()
-        results.append(benchmark(name, desc, policy, den, feats, warm, n, 1.0 / args.rate if args.rate else 0.0))
+        results.append(benchmark(name, desc, policy, den, feats, warm, n, args.period))
         del policy, den
     names = [r.name for r in results]
     notes = [
@@ -211,7 +211,7 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
         f"{N_ACTION_STEPS}-action chunks), after {args.warmup} warm-up calls and a second reset().",
         "first call: RDP runs its init phase (K_init evaluations) once per episode; DP computes a chunk.",
         "random weights, B = 1, processors skipped (normalised random observations into select_action).",
-        (f"paced at {args.rate:g} Hz: one call per {1e3 / args.rate:.0f} ms tick, sleeping in between (slower "
+        (f"paced at {args.rate:g} Hz: one call per {args.period * 1e3:.0f} ms tick, sleeping in between (slower "
          "than back to back: the CPU idles between calls)." if args.rate else
          "calls back to back (--rate HZ paces them like a control loop)."),
         "the ResNet's convolutions run channels-last in every policy (RDP's eval-mode default, applied to "
@@ -312,6 +312,7 @@ def parse_args() -> argparse.Namespace:
     args = p.parse_args()
     if args.rate < 0:
         p.error(f"--rate must be >= 0 Hz (0: back to back), got {args.rate}")
+    args.period = 1.0 / args.rate if args.rate else 0.0  # seconds per tick; 0: back to back
     return args
 
 
@@ -327,13 +328,13 @@ def main() -> None:
               "slower. Time on a quiet machine.")
     all_results, all_ok = {}, True
     # Paced or other-thread-count runs never overwrite the default (back to back, 2 threads) results.
+    period_ms = args.period * 1e3
     suffix = (f"_{args.rate:g}hz" if args.rate else "") + (f"_{args.threads}thr" if args.threads != 2 else "")
     for setting in args.settings:
         results, notes = run_setting(setting, args)
         all_results[setting] = results
         checks = check_targets(setting, results)
         all_ok &= all(ok for _, ok in checks)
-        period_ms = 1e3 / args.rate if args.rate else 0.0
         print(f"\n== {setting} ==\n{format_table(results, period_ms)}")
         print("\n".join(f"  note: {n}" for n in notes))
         print("\n".join(f"  {'PASS' if ok else 'FAIL'}: {msg}" for msg, ok in checks))

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import time
-import types
 from collections.abc import Callable
 
 import numpy as np
@@ -60,37 +59,29 @@ def print_ab(title: str, times: dict[str, np.ndarray], base: str) -> None:
     print(f"\n{title}")
     print(f"{'':<24} {'p50 ms':>8} {'p99 ms':>8} {'p50 vs ' + base:>{9 + len(base)}}")
     for name, t in times.items():
-        print(f"{name:<24} {np.median(t):>8.3f} {np.percentile(t, 99):>8.3f} {np.median(t) / ref:>{8 + len(base)}.2f}x")
+        print(f"{name:<24} {np.median(t):>8.3f} {np.percentile(t, 99):>8.3f} "
+              f"{np.median(t) / ref:>{8 + len(base)}.2f}x")
 
 
-def select_action_fn(policy: RollingDiffusionPolicy, setting: str) -> Callable[[], object]:
+def cycling(fn: Callable[[dict], object], setting: str) -> Callable[[], object]:
+    """``fn`` on the next of 16 fixed random observations of ``setting`` at each call."""
     obs = [random_observation(SETTINGS[setting]) for _ in range(16)]
     count = iter(range(10**9))
-    return lambda: policy.select_action(obs[next(count) % len(obs)])
-
-
-def module_path_forward(self, sample, tau, cond, time_emb=None):
-    """The denoiser's forward through ``nn.TransformerEncoder`` (what training runs)."""
-    if time_emb is None:
-        time_emb = self.embed_time(tau)
-    x = torch.cat([self.cond_in(cond), self.action_in(sample) + time_emb], dim=1) + self.pos_embed
-    return self.head(self.norm_out(self.encoder(x)[:, self.n_obs_steps:]))
+    return lambda: fn(obs[next(count) % len(obs)])
 
 
 def encoder_ab(calls: int) -> dict[str, np.ndarray]:
     policies = {"channels-last": make("image"), "default layout": make("image", channels_last_inference=False)}
     policies["default layout"].load_state_dict(policies["channels-last"].state_dict())
-    obs = [random_observation(SETTINGS["image"]) for _ in range(16)]
-    fns = {name: (lambda p=p, i=iter(range(10**9)): p.obs_encoder(obs[next(i) % 16])) for name, p in policies.items()}
-    return interleaved(fns, calls)
+    return interleaved({name: cycling(p.obs_encoder, "image") for name, p in policies.items()}, calls)
 
 
 def fused_ab(calls: int) -> dict[str, np.ndarray]:
     fused, module = make("keypoints"), make("keypoints")
     module.load_state_dict(fused.state_dict())
-    module.denoiser.forward = types.MethodType(module_path_forward, module.denoiser)
-    return interleaved({"fused layer op": select_action_fn(fused, "keypoints"),
-                        "nn.TransformerEncoder": select_action_fn(module, "keypoints")}, calls)
+    module.denoiser.fused_layers = module.denoiser.encoder.__call__  # the nn.TransformerEncoder path
+    return interleaved({"fused layer op": cycling(fused.select_action, "keypoints"),
+                        "nn.TransformerEncoder": cycling(module.select_action, "keypoints")}, calls)
 
 
 def layer_share(n_layers: int, calls: int) -> tuple[float, float]:

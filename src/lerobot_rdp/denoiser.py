@@ -59,23 +59,27 @@ class RollingTransformerDenoiser(nn.Module):
             time_emb = self.embed_time(tau)
         tokens = self.action_in(sample) + time_emb
         x = torch.cat([self.cond_in(cond), tokens], dim=1) + self.pos_embed
-        if self.training or torch.is_grad_enabled():
-            x = self.encoder(x)
-        else:
-            for layer in self.encoder.layers:
-                x = _fused_layer(layer, x)
+        x = self.encoder(x) if self.training or torch.is_grad_enabled() else self.fused_layers(x)
         return self.head(self.norm_out(x[:, self.n_obs_steps :]))
+
+    def fused_layers(self, x: Tensor) -> Tensor:
+        """``self.encoder(x)`` at inference, through each layer's fused op (see ``_fused_layer``)."""
+        for layer in self.encoder.layers:
+            x = _fused_layer(layer, x)
+        return x
 
 
 def _fused_layer(layer: nn.TransformerEncoderLayer, x: Tensor) -> Tensor:
     """The op ``nn.TransformerEncoderLayer`` itself dispatches to at inference (its "fast path"),
     called without the ~20 Python checks in front of it: skipping them takes 15-17% off a keypoints
     ``select_action`` on the 2-core VM (benchmarks/profile_rdp.py). The checks hold by construction
-    here: eval mode, no grad, no mask, batch-first, norm-first, GELU, one packed QKV projection."""
+    here: eval mode, no grad, no mask, batch-first, one packed QKV projection; the activation and the
+    norm placement are read from the layer, as its own fast path does."""
     attn = layer.self_attn
     return torch._transformer_encoder_layer_fwd(
         x, attn.embed_dim, attn.num_heads, attn.in_proj_weight, attn.in_proj_bias,
-        attn.out_proj.weight, attn.out_proj.bias, True, True, layer.norm1.eps,
+        attn.out_proj.weight, attn.out_proj.bias, layer.activation_relu_or_gelu == 2, layer.norm_first,
+        layer.norm1.eps,
         layer.norm1.weight, layer.norm1.bias, layer.norm2.weight, layer.norm2.bias,
         layer.linear1.weight, layer.linear1.bias, layer.linear2.weight, layer.linear2.bias, None, None,
     )

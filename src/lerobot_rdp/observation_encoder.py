@@ -36,8 +36,8 @@ class RollingObservationEncoder(nn.Module):
 
     def train(self, mode: bool = True) -> RollingObservationEncoder:
         """Channels-last convolutions for inference (``eval()``): oneDNN runs the ResNet 11-19% faster
-        on CPU in that layout (benchmarks/profile_rdp.py on the 2-core VM). Training keeps the default layout, so
-        saved weights are ordinary tensors."""
+        on CPU in that layout (benchmarks/profile_rdp.py on the 2-core VM). Training keeps the default
+        layout, so saved weights are ordinary tensors."""
         super().train(mode)
         if self.image_keys and self.channels_last_inference:
             # inference_mode(False): real parameters, even if eval() is called under inference_mode.
