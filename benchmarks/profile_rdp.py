@@ -7,12 +7,13 @@ between runs), with the same weights on both sides:
 
 1. Image encoder, channels-last (``channels_last_inference=true``, the default) against the default
    layout: p50 / p99 ms of ``obs_encoder`` at batch 1.
-2. Keypoints ``select_action`` with the transformer layers' fused op called directly (the default at
-   inference) against the ``nn.TransformerEncoder`` modules, which check ~20 conditions in Python
-   before calling that same op.
+2. Keypoints ``select_action`` as shipped (each transformer layer's fused op called directly, on
+   weights stored ``(in, out)``-contiguous; scheduler scales precomputed in ``set_timesteps``) against
+   session 3's path (the same op on the modules' own weights; scales computed from the times at each
+   step) and against the ``nn.TransformerEncoder`` modules, which check ~20 conditions in Python
+   before calling that op.
 3. Keypoints ``select_action`` under the torch profiler: CPU time per call and the share spent inside
-   the transformer layers (``aten::_transformer_encoder_layer_fwd``), for the shipped 4-layer denoiser
-   and a 2-layer one.
+   the transformer layers, for the shipped 4-layer denoiser and a 2-layer one.
 
 Random weights, normalised random observations, ``inference_mode``, the settings of latency.py.
 """
@@ -25,9 +26,10 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+from torch import Tensor
 from latency import ENCODER, HORIZON, N_ACTION_STEPS, N_OBS_STEPS, OUTPUT, SETTINGS, random_observation
 
-from lerobot_rdp import RollingDiffusionConfig, RollingDiffusionPolicy
+from lerobot_rdp import RollingDiffusionConfig, RollingDiffusionPolicy, RollingDiffusionScheduler
 
 
 def make(setting: str, **overrides) -> RollingDiffusionPolicy:
@@ -76,17 +78,37 @@ def encoder_ab(calls: int) -> dict[str, np.ndarray]:
     return interleaved({name: cycling(p.obs_encoder, "image") for name, p in policies.items()}, calls)
 
 
-def fused_ab(calls: int) -> dict[str, np.ndarray]:
-    fused, module = make("keypoints"), make("keypoints")
-    module.load_state_dict(fused.state_dict())
-    module.denoiser.fused_layers = module.denoiser.encoder.__call__  # the nn.TransformerEncoder path
-    return interleaved({"fused layer op": cycling(fused.select_action, "keypoints"),
-                        "nn.TransformerEncoder": cycling(module.select_action, "keypoints")}, calls)
+def layers_ab(calls: int) -> dict[str, np.ndarray]:
+    """The shipped path against what it replaced, one change at a time, on the same weights: the
+    weights' layout, the scheduler step fed the times instead of precomputed scales (``step_with``
+    seam), and the ``nn.TransformerEncoder`` modules instead of the fused op (``inference_layers``)."""
+    variants = {"shipped": (), "(out, in) weights": ("layout",), "session 3: + scales per step": ("layout", "scales"),
+                "nn.TransformerEncoder": ("layout", "scales", "modules")}
+    policies = {}
+    for name, undo in variants.items():
+        policy = policies[name] = make("keypoints")
+        den, sched = policy.denoiser, policy.scheduler
+        if "layout" in undo:
+            for weight in den.layer_linear_weights():
+                weight.data = weight.data.contiguous()
+        if "scales" in undo:
+            sched.step_with = lambda out, c, x, sched=sched: RollingDiffusionScheduler.step_with(
+                sched, out, sched.coefficients(c.tau_from, c.tau_to), x)
+        if "modules" in undo:
+            den.inference_layers = den.encoder.__call__
+    return interleaved({name: cycling(p.select_action, "keypoints") for name, p in policies.items()}, calls)
 
 
 def layer_share(n_layers: int, calls: int) -> tuple[float, float]:
     """(CPU ms per select_action call, fraction inside the transformer layers), under the profiler."""
     policy = make("keypoints", n_layers=n_layers)
+    layers = policy.denoiser.inference_layers
+
+    def recorded(x: Tensor) -> Tensor:
+        with torch.profiler.record_function("rdp.layers"):
+            return layers(x)
+
+    policy.denoiser.inference_layers = recorded
     obs = random_observation(SETTINGS["keypoints"])
     with torch.inference_mode():
         for _ in range(20):
@@ -96,8 +118,8 @@ def layer_share(n_layers: int, calls: int) -> tuple[float, float]:
                 policy.select_action(obs)
     events = prof.key_averages()
     total = sum(e.self_cpu_time_total for e in events)
-    layers = sum(e.cpu_time_total for e in events if e.key == "aten::_transformer_encoder_layer_fwd")
-    return total / calls / 1e3, layers / total
+    in_layers = sum(e.cpu_time_total for e in events if e.key == "rdp.layers")
+    return total / calls / 1e3, in_layers / total
 
 
 def main() -> None:
@@ -109,7 +131,8 @@ def main() -> None:
     print(f"batch 1, {args.threads} threads, {args.calls} calls per row, interleaved")
 
     print_ab("1. image obs_encoder: convolution layout", encoder_ab(args.calls), "default layout")
-    print_ab("2. keypoints select_action: transformer layers", fused_ab(args.calls), "nn.TransformerEncoder")
+    print_ab("2. keypoints select_action: transformer layers and scheduler step", layers_ab(args.calls),
+             "nn.TransformerEncoder")
     print(f"\n3. keypoints select_action under the torch profiler, {args.calls // 2} calls")
     print(f"{'denoiser':<12} {'CPU ms/call':>12} {'in layers':>10} {'ms/layer':>9} {'rest ms':>8}")
     for n_layers in (4, 2):

@@ -1,5 +1,5 @@
 """The inference-only shortcuts change speed, never results: channels-last convolutions in eval mode,
-the cached per-row time embedding, and the transformer layers' fused op."""
+the cached per-row time embedding, the transformer layers' fused op and their weights' layout."""
 
 from __future__ import annotations
 
@@ -120,3 +120,46 @@ def test_fused_layers_give_the_module_path_and_training_keeps_it():
     out.sum().backward()
     assert all(p.grad is not None for p in den.encoder.parameters())
 
+
+
+def test_eval_layout_keeps_values_and_saves_ordinary_tensors(tmp_path):
+    """eval() stores the layers' linear weights (in, out)-contiguous, train() restores the layout; the
+    values, the saved checkpoint and the loaded policy's actions do not change."""
+    torch.manual_seed(0)
+    policy = RollingDiffusionPolicy(small_config())
+    weights = policy.denoiser.layer_linear_weights()
+    before = [w.detach().clone() for w in weights]
+    assert all(w.is_contiguous() for w in weights)
+    policy.eval()
+    assert all(not w.is_contiguous() and w.t().is_contiguous() for w in weights)
+    assert all(torch.equal(w, b) for w, b in zip(weights, before, strict=True))
+    policy.save_pretrained(tmp_path)
+    loaded = RollingDiffusionPolicy.from_pretrained(tmp_path).eval()
+    assert all(not w.is_contiguous() for w in loaded.denoiser.layer_linear_weights())
+    obs = keypoint_obs(2)
+    with torch.inference_mode():
+        policy.reset()
+        loaded.reset()
+        noise = torch.randn(2, policy.config.horizon, 2)
+        torch.testing.assert_close(policy.select_action(obs, noise=noise), loaded.select_action(obs, noise=noise),
+                                   rtol=0, atol=0)
+    policy.train()
+    assert all(w.is_contiguous() for w in weights)
+    assert all(torch.equal(w, b) for w, b in zip(weights, before, strict=True))
+
+
+def test_weights_changed_in_place_in_eval_mode_are_used():
+    """An EMA update or a hand edit changes weights in place without train(): inference must use them."""
+    torch.manual_seed(0)
+    den = RollingDiffusionPolicy(small_config()).eval().denoiser
+    x, tau, cond = torch.randn(2, 8, 2), torch.rand(2, 8), torch.randn(2, 2, den.cond_in.in_features)
+    with torch.inference_mode():
+        before = den(x, tau, cond)
+    with torch.no_grad():
+        den.encoder.layers[-1].linear2.weight.mul_(3.0)
+    with torch.inference_mode():
+        after = den(x, tau, cond)
+    with torch.enable_grad():
+        module = den(x, tau, cond).detach()
+    assert not torch.allclose(before, after)
+    torch.testing.assert_close(after, module, rtol=1e-6, atol=1e-6)

@@ -136,3 +136,23 @@ def test_oracle_loop_reproduces_trajectory(schedule, prediction, steps, k_init):
         action, window = s.shift(window, at_one[:, k + W])
         emitted.append(action)
     torch.testing.assert_close(torch.stack(emitted, 1), traj[:, :n_actions], atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("schedule,prediction", [("cosine", "sample"), ("cosine", "v_prediction"),
+                                                 ("squaredcos_cap_v2", "epsilon")])
+def test_precomputed_steps_equal_the_general_step(schedule, prediction):
+    """The policy steps with ``rolling_steps`` / ``init_steps``, computed once in set_timesteps; they must
+    give what ``step`` computes from the time rows."""
+    s = RollingDiffusionScheduler(W, noise_schedule=schedule, prediction_type=prediction,
+                                  num_inference_steps=2, num_init_steps=5)
+    for rows, steps in ((s.rolling_schedule, s.rolling_steps), (s.init_schedule, s.init_steps)):
+        assert len(steps) == len(rows) - 1
+        for k, c in enumerate(steps):
+            x, out = torch.randn(3, W, 2), torch.randn(3, W, 2)
+            want = s.step(out, rows[k].expand(3, -1), rows[k + 1], x)
+            got = s.step_with(out, c, x)
+            torch.testing.assert_close(got.prev_sample, want.prev_sample, rtol=1e-6, atol=1e-6)
+            assert torch.equal(got.prev_sample[:, ~c.moving[:, 0]], x[:, ~c.moving[:, 0]])  # unmoved: bit for bit
+    s.set_timesteps(3, 4)  # new times, new coefficients
+    assert len(s.rolling_steps) == 3 and len(s.init_steps) == 4
+    assert s.to("cpu") is s and s.device == torch.device("cpu")

@@ -59,10 +59,27 @@ class RollingTransformerDenoiser(nn.Module):
             time_emb = self.embed_time(tau)
         tokens = self.action_in(sample) + time_emb
         x = torch.cat([self.cond_in(cond), tokens], dim=1) + self.pos_embed
-        x = self.encoder(x) if self.training or torch.is_grad_enabled() else self.fused_layers(x)
+        x = self.encoder(x) if self.training or torch.is_grad_enabled() else self.inference_layers(x)
         return self.head(self.norm_out(x[:, self.n_obs_steps :]))
 
-    def fused_layers(self, x: Tensor) -> Tensor:
+    def train(self, mode: bool = True) -> RollingTransformerDenoiser:
+        """For inference (``eval()``) the layers' linear weights are stored ``(in, out)``-contiguous, as
+        transposed views: the same values, but at ~18 tokens MKL's GEMM runs up to twice as fast on that
+        layout (benchmarks/profile_rdp.py). Training restores the default layout; saved weights are
+        ordinary tensors either way (safetensors writes them contiguous)."""
+        super().train(mode)
+        with torch.inference_mode(False), torch.no_grad():  # real parameters, even under inference_mode
+            for weight in self.layer_linear_weights():
+                weight.data = weight.data.contiguous() if mode else weight.data.t().contiguous().t()
+        return self
+
+    def layer_linear_weights(self) -> list[nn.Parameter]:
+        """The ``(out, in)`` weights of the transformer layers' projections (QKV, out, feed-forward)."""
+        return [w for layer in self.encoder.layers
+                for w in (layer.self_attn.in_proj_weight, layer.self_attn.out_proj.weight,
+                          layer.linear1.weight, layer.linear2.weight)]
+
+    def inference_layers(self, x: Tensor) -> Tensor:
         """``self.encoder(x)`` at inference, through each layer's fused op (see ``_fused_layer``)."""
         for layer in self.encoder.layers:
             x = _fused_layer(layer, x)

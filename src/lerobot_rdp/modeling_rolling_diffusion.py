@@ -19,7 +19,7 @@ from .configuration_rolling_diffusion import RollingDiffusionConfig
 from .denoiser import RollingTransformerDenoiser
 from .model_card import build_model_card
 from .observation_encoder import RollingObservationEncoder
-from .rolling_scheduler import RollingDiffusionScheduler
+from .rolling_scheduler import RollingDiffusionScheduler, StepCoefficients
 
 
 class RollingDiffusionPolicy(PreTrainedPolicy):
@@ -152,25 +152,28 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
 
     def _advance(self, cond: Tensor, noise: Tensor | None = None) -> Tensor:
         """Denoise the window to rolling t = 0, emit its clean first action and shift."""
+        if self.scheduler.device != cond.device:  # once per device (and after set_inference_steps)
+            self.scheduler.to(cond.device)
         if self._window is None:
             window = noise if noise is not None else torch.randn(
                 cond.shape[0], self.config.horizon, self.action_dim, device=cond.device, dtype=cond.dtype
             )
-            window = self._sweep(window, self.scheduler.init_schedule, cond)
+            window = self._sweep(window, self.scheduler.init_steps, cond)
         else:
-            window = self._sweep(self._window, self.scheduler.rolling_schedule, cond)
+            window = self._sweep(self._window, self.scheduler.rolling_steps, cond)
         self.last_window = window
         fresh = torch.randn(window.shape[0], self.action_dim, device=window.device, dtype=window.dtype)
         action, self._window = self.scheduler.shift(window, fresh)
         return action
 
-    def _sweep(self, window: Tensor, schedule: Tensor, cond: Tensor) -> Tensor:
-        """Run one phase: a network evaluation per consecutive pair of rows of ``schedule``."""
-        schedule = schedule.to(window.device)
-        for tau_from, tau_to in zip(schedule[:-1], schedule[1:], strict=True):
-            tau = tau_from.expand(window.shape[0], -1)
-            out = self.denoiser(window, tau, cond, self._time_embedding(tau_from, window))
-            step = self.scheduler.step(out, tau, tau_to, window)
+    def _sweep(self, window: Tensor, steps: list[StepCoefficients], cond: Tensor) -> Tensor:
+        """Run one phase: a network evaluation per step of the scheduler's ``rolling_steps`` or
+        ``init_steps``."""
+        for coefficients in steps:
+            tau_from = coefficients.tau_from
+            out = self.denoiser(window, tau_from.expand(window.shape[0], -1), cond,
+                                self._time_embedding(tau_from, window))
+            step = self.scheduler.step_with(out, coefficients, window)
             window, self.last_prediction = step.prev_sample, step.pred_original_sample
         return window
 
@@ -255,12 +258,12 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
 
     def _nonfinite_rows(self, batch: dict[str, Tensor]) -> Tensor | None:
         """Rows (environments) with NaN/inf in any observation; raise unless configured to hold."""
+        if all(bool(torch.isfinite(batch[key]).all()) for key in self.config.input_features):
+            return None  # the usual case, in one reduction per input
         bad = None
         for key in self.config.input_features:
             rows = ~torch.isfinite(batch[key]).flatten(1).all(1)
             bad = rows if bad is None else bad | rows
-        if bad is None or not bad.any():
-            return None
         envs = bad.nonzero().flatten().tolist()
         keys = [k for k in self.config.input_features if not torch.isfinite(batch[k]).all()]
         if self.config.on_nonfinite_observation == "raise" or self._last_action is None:

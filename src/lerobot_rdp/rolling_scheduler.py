@@ -32,6 +32,23 @@ class RollingStepOutput:
     pred_original_sample: Tensor  # the (clipped) clean-window estimate
 
 
+@dataclass
+class StepCoefficients:
+    """The per-token scales of one step between two time rows. ``set_timesteps`` computes them once for
+    every step of both phases, so a control step spends no time on the noise schedule."""
+
+    tau_from: Tensor  # (..., W)
+    tau_to: Tensor
+    alpha_from: Tensor  # (..., W, 1), and the same for the three below
+    sigma_from: Tensor
+    alpha_to: Tensor
+    sigma_to: Tensor
+    moving: Tensor  # bool: tau_to < tau_from; other tokens are returned unchanged
+
+    def to(self, device: torch.device | str) -> StepCoefficients:
+        return StepCoefficients(*(getattr(self, f).to(device) for f in self.__dataclass_fields__))
+
+
 class RollingDiffusionScheduler:
     """Per-token noising and deterministic (DDIM, eta = 0) denoising of a rolling action window.
 
@@ -93,6 +110,23 @@ class RollingDiffusionScheduler:
         # Pin the ends exactly: linspace and float division must not leave 1e-8 of noise on a_0.
         self.rolling_schedule[-1] = self.rolling_times(torch.zeros(()))
         self.init_schedule[-1] = self.rolling_schedule[-1]
+        # One StepCoefficients per network evaluation of each phase, in order.
+        self.rolling_steps = [self.coefficients(a, b) for a, b in zip(self.rolling_schedule[:-1],
+                                                                      self.rolling_schedule[1:], strict=True)]
+        self.init_steps = [self.coefficients(a, b) for a, b in zip(self.init_schedule[:-1],
+                                                                   self.init_schedule[1:], strict=True)]
+
+    @property
+    def device(self) -> torch.device:
+        return self.rolling_schedule.device
+
+    def to(self, device: torch.device | str) -> RollingDiffusionScheduler:
+        """Move the schedules and their step coefficients, so sampling on an accelerator copies nothing."""
+        self.rolling_schedule = self.rolling_schedule.to(device)
+        self.init_schedule = self.init_schedule.to(device)
+        self.rolling_steps = [c.to(device) for c in self.rolling_steps]
+        self.init_steps = [c.to(device) for c in self.init_steps]
+        return self
 
     def rolling_times(self, t: Tensor) -> Tensor:
         """Paper eq. 7: ``tau_w = (w + t) / W``; ``t`` of any shape, output ``t.shape + (W,)``."""
@@ -157,9 +191,20 @@ class RollingDiffusionScheduler:
         return alpha.unsqueeze(-1) * noise - sigma.unsqueeze(-1) * original_samples
 
     # -------------------------------------------------------------------------------------- sampling
+    def coefficients(self, tau_from: Tensor, tau_to: Tensor) -> StepCoefficients:
+        """The scales of a step from ``tau_from`` to ``tau_to`` (broadcastable to each other)."""
+        tau_from, tau_to = torch.broadcast_tensors(tau_from, tau_to.to(tau_from.device))
+        alpha_from, sigma_from = (x.unsqueeze(-1) for x in self.alpha_sigma(tau_from))
+        alpha_to, sigma_to = (x.unsqueeze(-1) for x in self.alpha_sigma(tau_to))
+        return StepCoefficients(tau_from, tau_to, alpha_from, sigma_from, alpha_to, sigma_to,
+                                (tau_to < tau_from).unsqueeze(-1))
+
     def predict_original(self, model_output: Tensor, sample: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
         """Clean-window and noise estimates ``(x0_hat, eps_hat)`` from the denoiser's output."""
         alpha, sigma = (s.unsqueeze(-1) for s in self.alpha_sigma(tau))
+        return self._predict(model_output, sample, alpha, sigma)
+
+    def _predict(self, model_output: Tensor, sample: Tensor, alpha: Tensor, sigma: Tensor) -> tuple[Tensor, Tensor]:
         if self.prediction_type == "epsilon":
             eps = model_output
             x0 = (sample - sigma * eps) / alpha
@@ -180,12 +225,13 @@ class RollingDiffusionScheduler:
         Tokens whose time does not change (the clean and the pure-noise parts of the factorisation)
         are returned unchanged, bit for bit.
         """
-        tau_from = tau_from.to(sample.device).expand(sample.shape[:-1])
-        tau_to = tau_to.to(sample.device).expand(sample.shape[:-1])
-        x0, eps = self.predict_original(model_output, sample, tau_from)
-        alpha_to, sigma_to = (s.unsqueeze(-1) for s in self.alpha_sigma(tau_to))
-        moved = alpha_to * x0 + sigma_to * eps
-        prev = torch.where((tau_to < tau_from).unsqueeze(-1), moved, sample)
+        return self.step_with(model_output, self.coefficients(tau_from.to(sample.device), tau_to), sample)
+
+    def step_with(self, model_output: Tensor, coefficients: StepCoefficients, sample: Tensor) -> RollingStepOutput:
+        """``step`` with precomputed scales, e.g. one of ``rolling_steps`` / ``init_steps``."""
+        c = coefficients
+        x0, eps = self._predict(model_output, sample, c.alpha_from, c.sigma_from)
+        prev = torch.where(c.moving, c.alpha_to * x0 + c.sigma_to * eps, sample)
         return RollingStepOutput(prev_sample=prev, pred_original_sample=x0)
 
     def shift(self, window: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
