@@ -22,7 +22,8 @@ encoder the same way).
 Measured per policy: network evaluations (NFE) per action, counted by a forward hook on the denoiser
 (RDP: ``policy.denoiser``; DP: ``policy.diffusion.unet``); ``select_action`` latency p50 / p99 / max
 over the steady-state calls; mean compute per action; the first call after ``reset()`` (RDP's one-off
-init phase) separately; parameter counts. Protocol: random weights (seeded), eval(), inference_mode,
+init phase) separately; parameter counts; and the machine's own jitter: the p99 / p50 of a fixed
+workload sized to RDP's median, timed the same way. Protocol: random weights (seeded), eval(), inference_mode,
 B = 1, ``--threads`` torch threads, cpu; reset + warm-up calls, then reset again and time every call.
 Normalised random observations go straight into ``select_action`` (LeRobot's processors are skipped:
 they cost the same for every policy). By default the calls run back to back; ``--rate HZ`` paces them
@@ -153,6 +154,7 @@ def timed_calls(policy: nn.Module, counter: list[int], features: dict[str, Polic
     call per tick, sleeping out the rest of it (an overrun starts the next tick at once)."""
     times, nfes = [], []
     for _ in range(n):
+        tick = time.perf_counter()  # the tick holds the observation's making too, as a robot's would
         obs = random_observation(features)
         before = counter[0]
         start = time.perf_counter()
@@ -161,8 +163,8 @@ def timed_calls(policy: nn.Module, counter: list[int], features: dict[str, Polic
         times.append((end - start) * 1e3)
         nfes.append(counter[0] - before)
         bar.update(1)
-        if period > 0 and end - start < period:
-            time.sleep(period - (end - start))
+        if period > 0 and end - tick < period:
+            time.sleep(period - (end - tick))
     return times, nfes
 
 
@@ -182,7 +184,7 @@ def benchmark(name: str, description: str, policy: nn.Module, denoiser: nn.Modul
                   steady_ms, steady_nfe, warm_ms, round(os.getloadavg()[0], 2))
 
 
-def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], list[str]]:
+def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], list[str], dict[str, float]]:
     feats = SETTINGS[setting]
     steady = math.ceil(args.calls / N_ACTION_STEPS) * N_ACTION_STEPS  # whole chunks: exact DP NFE/action
     ddpm_steady = args.dp_ddpm_chunks * N_ACTION_STEPS
@@ -206,6 +208,7 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
         results.append(benchmark(name, desc, policy, den, feats, warm, n, args.period))
         del policy, den
     names = [r.name for r in results]
+    jitter = machine_jitter(results[0].stat("p50"), steady, args.period)
     notes = [
         f"steady = {steady} calls after the first call following reset() (--calls rounded up to whole "
         f"{N_ACTION_STEPS}-action chunks), after {args.warmup} warm-up calls and a second reset().",
@@ -223,10 +226,40 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     if "DP-DDPM100" in names:
         notes.append(f"DP-DDPM100: only {ddpm_steady} steady calls ({args.dp_ddpm_chunks} chunk(s), "
                      f"~10 s each at Push-T size on 2 cores) and {min(args.warmup, 1)} warm-up call.")
+    notes.append(f"machine jitter: the same fixed work every call ({jitter['matmuls']} 256x256 matmuls, sized to "
+                 f"RDP's p50), timed the same way: p50 {jitter['p50']:.2f} ms, p99 {jitter['p99']:.2f} ms, "
+                 f"p99/p50 {jitter['p99'] / jitter['p50']:.2f} (RDP: {results[0].stat('p99') / results[0].stat('p50'):.2f}).")
     if setting == "image":
         notes.append(f"DP encodes all n_obs_steps = {N_OBS_STEPS} frames per chunk; RDP encodes only the "
                      "newest frame per call (cached features).")
-    return results, notes
+    return results, notes, jitter
+
+
+def machine_jitter(median_ms: float, n: int, period: float = 0.0) -> dict[str, float]:
+    """p50 / p99 of a fixed workload (a loop of 256x256 matmuls) sized to ``median_ms``, timed like the
+    policies (``n`` calls, same pacing). The same work every call: its tail is the machine's, not a
+    policy's, and says how far below a p99 target a policy's median has to sit on this machine."""
+    a = torch.randn(256, 256)
+
+    def work(k: int) -> float:
+        start = time.perf_counter()
+        for _ in range(k):
+            torch.mm(a, a)
+        return (time.perf_counter() - start) * 1e3
+
+    per_matmul = float(np.median([work(20) for _ in range(15)])) / 20
+    k = max(1, round(median_ms / per_matmul))
+    for _ in range(3):  # refine on the median of whole calls, as they will be timed
+        k = max(1, round(k * median_ms / float(np.median([work(k) for _ in range(25)]))))
+    times = []
+    for _ in range(n):
+        tick = time.perf_counter()
+        times.append(work(k))
+        if period > 0 and time.perf_counter() - tick < period:
+            time.sleep(period - (time.perf_counter() - tick))
+    x = np.asarray(times)
+    return {"matmuls": k, "p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
+            "max": float(x.max())}
 
 
 def late_fraction(r: Result, period_ms: float) -> float:
@@ -331,7 +364,7 @@ def main() -> None:
     period_ms = args.period * 1e3
     suffix = (f"_{args.rate:g}hz" if args.rate else "") + (f"_{args.threads}thr" if args.threads != 2 else "")
     for setting in args.settings:
-        results, notes = run_setting(setting, args)
+        results, notes, jitter = run_setting(setting, args)
         all_results[setting] = results
         checks = check_targets(setting, results)
         all_ok &= all(ok for _, ok in checks)
@@ -339,7 +372,7 @@ def main() -> None:
         print("\n".join(f"  note: {n}" for n in notes))
         print("\n".join(f"  {'PASS' if ok else 'FAIL'}: {msg}" for msg, ok in checks))
         payload = {"setting": setting, "machine": info, "args": {k: str(v) for k, v in vars(args).items()},
-                   "notes": notes, "checks": [{"check": m, "pass": ok} for m, ok in checks],
+                   "notes": notes, "machine_jitter": jitter, "checks": [{"check": m, "pass": ok} for m, ok in checks],
                    "policies": [asdict(r) | {k: r.stat(k) for k in ("p50", "p99", "max", "mean", "nfe")}
                                 | ({"late_fraction": late_fraction(r, period_ms)} if period_ms else {})
                                 for r in results]}
