@@ -23,7 +23,7 @@ Measured per policy: network evaluations (NFE) per action, counted by a forward 
 (RDP: ``policy.denoiser``; DP: ``policy.diffusion.unet``); ``select_action`` latency p50 / p99 / max
 over the steady-state calls; mean compute per action; the first call after ``reset()`` (RDP's one-off
 init phase) separately; parameter counts; and the machine's own jitter: the p99 / p50 of a fixed
-workload sized to RDP's median, timed the same way. Protocol: random weights (seeded), eval(), inference_mode,
+workload sized to RDP's back-to-back median, timed the same way (paced too, under ``--rate``). Protocol: random weights (seeded), eval(), inference_mode,
 B = 1, ``--threads`` torch threads, cpu; reset + warm-up calls, then reset again and time every call.
 Normalised random observations go straight into ``select_action`` (LeRobot's processors are skipped:
 they cost the same for every policy). By default the calls run back to back; ``--rate HZ`` paces them
@@ -206,9 +206,12 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
         torch.manual_seed(args.seed)
         policy, den = build()
         results.append(benchmark(name, desc, policy, den, feats, warm, n, args.period))
+        if name == "RDP":  # the work the machine-jitter reference is sized to: RDP's back-to-back cost
+            size_ms = results[-1].stat("p50") if not args.period else float(np.median(
+                benchmark(name, desc, policy, den, feats, warm, 50).steady_ms))
         del policy, den
     names = [r.name for r in results]
-    jitter = machine_jitter(results[0].stat("p50"), steady, args.period)
+    jitter = machine_jitter(size_ms, steady, args.period)
     notes = [
         f"steady = {steady} calls after the first call following reset() (--calls rounded up to whole "
         f"{N_ACTION_STEPS}-action chunks), after {args.warmup} warm-up calls and a second reset().",
@@ -227,7 +230,8 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
         notes.append(f"DP-DDPM100: only {ddpm_steady} steady calls ({args.dp_ddpm_chunks} chunk(s), "
                      f"~10 s each at Push-T size on 2 cores) and {min(args.warmup, 1)} warm-up call.")
     notes.append(f"machine jitter: the same fixed work every call ({jitter['matmuls']} 256x256 matmuls, sized to "
-                 f"RDP's p50), timed the same way: p50 {jitter['p50']:.2f} ms, p99 {jitter['p99']:.2f} ms, "
+                 f"RDP's back-to-back p50, {size_ms:.2f} ms), timed the same way: p50 {jitter['p50']:.2f} ms, "
+                 f"p99 {jitter['p99']:.2f} ms, "
                  f"p99/p50 {jitter['p99'] / jitter['p50']:.2f} (RDP: {results[0].stat('p99') / results[0].stat('p50'):.2f}).")
     if setting == "image":
         notes.append(f"DP encodes all n_obs_steps = {N_OBS_STEPS} frames per chunk; RDP encodes only the "

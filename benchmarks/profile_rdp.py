@@ -59,9 +59,10 @@ def interleaved(fns: dict[str, Callable[[], object]], calls: int, rounds: int = 
 def print_ab(title: str, times: dict[str, np.ndarray], base: str) -> None:
     ref = np.median(times[base])
     print(f"\n{title}")
-    print(f"{'':<24} {'p50 ms':>8} {'p99 ms':>8} {'p50 vs ' + base:>{9 + len(base)}}")
+    width = max(24, *(len(name) for name in times))
+    print(f"{'':<{width}} {'p50 ms':>8} {'p99 ms':>8} {'p50 vs ' + base:>{9 + len(base)}}")
     for name, t in times.items():
-        print(f"{name:<24} {np.median(t):>8.3f} {np.percentile(t, 99):>8.3f} "
+        print(f"{name:<{width}} {np.median(t):>8.3f} {np.percentile(t, 99):>8.3f} "
               f"{np.median(t) / ref:>{8 + len(base)}.2f}x")
 
 
