@@ -23,8 +23,9 @@ Measured per policy: network evaluations (NFE) per action, counted by a forward 
 (RDP: ``policy.denoiser``; DP: ``policy.diffusion.unet``); ``select_action`` latency p50 / p99 / max
 over the steady-state calls; mean compute per action; the first call after ``reset()`` (RDP's one-off
 init phase) separately; parameter counts; and the machine's own jitter: the p99 / p50 of a fixed
-workload sized to RDP's back-to-back median, timed the same way (paced too, under ``--rate``). Protocol: random weights (seeded), eval(), inference_mode,
-B = 1, ``--threads`` torch threads, cpu; reset + warm-up calls, then reset again and time every call.
+workload sized to RDP's back-to-back median, timed the same way (paced too, under ``--rate``).
+Protocol: random weights (seeded), eval(), inference_mode, B = 1, ``--threads`` torch threads, cpu;
+reset + warm-up calls, then reset again and time every call.
 Normalised random observations go straight into ``select_action`` (LeRobot's processors are skipped:
 they cost the same for every policy). By default the calls run back to back; ``--rate HZ`` paces them
 like a control loop (sleep until the next tick, as ``lerobot-rollout`` does at ``--fps``), which lets the
@@ -229,10 +230,11 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     if "DP-DDPM100" in names:
         notes.append(f"DP-DDPM100: only {ddpm_steady} steady calls ({args.dp_ddpm_chunks} chunk(s), "
                      f"~10 s each at Push-T size on 2 cores) and {min(args.warmup, 1)} warm-up call.")
-    notes.append(f"machine jitter: the same fixed work every call ({jitter['matmuls']} 256x256 matmuls, sized to "
-                 f"RDP's back-to-back p50, {size_ms:.2f} ms), timed the same way: p50 {jitter['p50']:.2f} ms, "
-                 f"p99 {jitter['p99']:.2f} ms, "
-                 f"p99/p50 {jitter['p99'] / jitter['p50']:.2f} (RDP: {results[0].stat('p99') / results[0].stat('p50'):.2f}).")
+    rdp_tail = results[0].stat("p99") / results[0].stat("p50")
+    notes.append(f"machine jitter: the same fixed work every call ({jitter['matmuls']} 256x256 matmuls, "
+                 f"sized to RDP's back-to-back p50, {size_ms:.2f} ms), timed the same way: "
+                 f"p50 {jitter['p50']:.2f} ms, p99 {jitter['p99']:.2f} ms, "
+                 f"p99/p50 {jitter['p99'] / jitter['p50']:.2f} (RDP: {rdp_tail:.2f}).")
     if setting == "image":
         notes.append(f"DP encodes all n_obs_steps = {N_OBS_STEPS} frames per chunk; RDP encodes only the "
                      "newest frame per call (cached features).")
@@ -376,7 +378,8 @@ def main() -> None:
         print("\n".join(f"  note: {n}" for n in notes))
         print("\n".join(f"  {'PASS' if ok else 'FAIL'}: {msg}" for msg, ok in checks))
         payload = {"setting": setting, "machine": info, "args": {k: str(v) for k, v in vars(args).items()},
-                   "notes": notes, "machine_jitter": jitter, "checks": [{"check": m, "pass": ok} for m, ok in checks],
+                   "notes": notes, "machine_jitter": jitter,
+                   "checks": [{"check": m, "pass": ok} for m, ok in checks],
                    "policies": [asdict(r) | {k: r.stat(k) for k in ("p50", "p99", "max", "mean", "nfe")}
                                 | ({"late_fraction": late_fraction(r, period_ms)} if period_ms else {})
                                 for r in results]}

@@ -83,7 +83,8 @@ def layers_ab(calls: int) -> dict[str, np.ndarray]:
     """The shipped path against what it replaced, one change at a time, on the same weights: the
     weights' layout, the scheduler step fed the times instead of precomputed scales (``step_with``
     seam), and the ``nn.TransformerEncoder`` modules instead of the fused op (``inference_layers``)."""
-    variants = {"shipped": (), "(out, in) weights": ("layout",), "session 3: + scales per step": ("layout", "scales"),
+    variants = {"shipped": (), "(out, in) weights": ("layout",),
+                "session 3: + scales per step": ("layout", "scales"),
                 "nn.TransformerEncoder": ("layout", "scales", "modules")}
     policies = {}
     for name, undo in variants.items():

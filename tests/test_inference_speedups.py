@@ -141,8 +141,7 @@ def test_eval_layout_keeps_values_and_saves_ordinary_tensors(tmp_path):
         policy.reset()
         loaded.reset()
         noise = torch.randn(2, policy.config.horizon, 2)
-        torch.testing.assert_close(policy.select_action(obs, noise=noise), loaded.select_action(obs, noise=noise),
-                                   rtol=0, atol=0)
+        assert torch.equal(policy.select_action(obs, noise=noise), loaded.select_action(obs, noise=noise))
     policy.train()
     assert all(w.is_contiguous() for w in weights)
     assert all(torch.equal(w, b) for w, b in zip(weights, before, strict=True))

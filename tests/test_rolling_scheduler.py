@@ -152,7 +152,8 @@ def test_precomputed_steps_equal_the_general_step(schedule, prediction):
             want = s.step(out, rows[k].expand(3, -1), rows[k + 1], x)
             got = s.step_with(out, c, x)
             torch.testing.assert_close(got.prev_sample, want.prev_sample, rtol=1e-6, atol=1e-6)
-            assert torch.equal(got.prev_sample[:, ~c.moving[:, 0]], x[:, ~c.moving[:, 0]])  # unmoved: bit for bit
+            still = ~c.moving[:, 0]
+            assert torch.equal(got.prev_sample[:, still], x[:, still])  # unmoved tokens: bit for bit
     s.set_timesteps(3, 4)  # new times, new coefficients
     assert len(s.rolling_steps) == 3 and len(s.init_steps) == 4
     assert s.to("cpu") is s and s.device == torch.device("cpu")

@@ -204,7 +204,8 @@ class RollingDiffusionScheduler:
         alpha, sigma = (s.unsqueeze(-1) for s in self.alpha_sigma(tau))
         return self._predict(model_output, sample, alpha, sigma)
 
-    def _predict(self, model_output: Tensor, sample: Tensor, alpha: Tensor, sigma: Tensor) -> tuple[Tensor, Tensor]:
+    def _predict(self, model_output: Tensor, sample: Tensor, alpha: Tensor,
+                 sigma: Tensor) -> tuple[Tensor, Tensor]:
         if self.prediction_type == "epsilon":
             eps = model_output
             x0 = (sample - sigma * eps) / alpha
@@ -227,7 +228,8 @@ class RollingDiffusionScheduler:
         """
         return self.step_with(model_output, self.coefficients(tau_from.to(sample.device), tau_to), sample)
 
-    def step_with(self, model_output: Tensor, coefficients: StepCoefficients, sample: Tensor) -> RollingStepOutput:
+    def step_with(self, model_output: Tensor, coefficients: StepCoefficients,
+                  sample: Tensor) -> RollingStepOutput:
         """``step`` with precomputed scales, e.g. one of ``rolling_steps`` / ``init_steps``."""
         c = coefficients
         x0, eps = self._predict(model_output, sample, c.alpha_from, c.sigma_from)
