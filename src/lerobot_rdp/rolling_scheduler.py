@@ -10,6 +10,12 @@ reused outside LeRobot. Every token ``w`` of a window of ``W`` actions carries i
 Both end at ``t = 0`` in ``[0, 1/W, ..., (W-1)/W]``; rolling starts at ``t = 1`` in
 ``[1/W, ..., 1]``, init at ``t = 1`` in pure noise. After a rolling sweep ``a_0`` is clean; dropping
 it and appending fresh noise (``shift``) puts the window back at rolling ``t = 1``.
+
+One control step, with the scales of each step computed once in ``set_timesteps``::
+
+    for c in scheduler.rolling_steps:  # S steps (scheduler.init_steps on the first call: K_init)
+        window = scheduler.step_with(model(window, c.tau_from), c, window).prev_sample
+    action, window = scheduler.shift(window, torch.randn_like(window[:, 0]))
 """
 
 from __future__ import annotations
