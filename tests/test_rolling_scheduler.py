@@ -154,6 +154,8 @@ def test_precomputed_steps_equal_the_general_step(schedule, prediction):
             torch.testing.assert_close(got.prev_sample, want.prev_sample, rtol=1e-6, atol=1e-6)
             still = ~c.moving[:, 0]
             assert torch.equal(got.prev_sample[:, still], x[:, still])  # unmoved tokens: bit for bit
+            assert c.key == tuple(rows[k].tolist())  # the host-side key of the row
     s.set_timesteps(3, 4)  # new times, new coefficients
     assert len(s.rolling_steps) == 3 and len(s.init_steps) == 4
     assert s.to("cpu") is s and s.device == torch.device("cpu")
+    assert s.rolling_steps[0].key == tuple(s.rolling_schedule[0].tolist())  # to() keeps the keys

@@ -172,19 +172,20 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
         for coefficients in steps:
             tau_from = coefficients.tau_from
             out = self.denoiser(window, tau_from.expand(window.shape[0], -1), cond,
-                                self._time_embedding(tau_from, window))
+                                self._time_embedding(tau_from, window, coefficients.key))
             step = self.scheduler.step_with(out, coefficients, window)
             window, self.last_prediction = step.prev_sample, step.pred_original_sample
         return window
 
-    def _time_embedding(self, tau_row: Tensor, like: Tensor) -> Tensor | None:
+    def _time_embedding(self, tau_row: Tensor, like: Tensor, row_key: tuple | None = None) -> Tensor | None:
         """The time embedding ``(1, W, D)`` of one schedule row, cached at inference: the same rows
-        come back every call. The key holds the row's values and the embedding weights' storage and
-        version counters, so training steps, ``load_state_dict`` or ``.to()`` invalidate it."""
+        come back every call. The key holds the row's values (``row_key``, the scheduler's host-side copy,
+        so an accelerator never syncs for it) and the embedding weights' storage and version counters,
+        so training steps, ``load_state_dict`` or ``.to()`` invalidate it."""
         if self.training or torch.is_grad_enabled() or not hasattr(self.denoiser, "embed_time"):
             return None  # training, or a stand-in denoiser (tests) that embeds time itself
         weights = tuple((p.data_ptr(), p._version) for p in self.denoiser.time_embed.parameters())
-        key = (tuple(tau_row.tolist()), like.device, like.dtype)
+        key = (row_key if row_key is not None else tuple(tau_row.tolist()), like.device, like.dtype)
         if weights != self._time_emb_weights:
             self._time_emb_cache, self._time_emb_weights = {}, weights
         if key not in self._time_emb_cache:

@@ -50,9 +50,11 @@ class StepCoefficients:
     alpha_to: Tensor
     sigma_to: Tensor
     moving: Tensor  # bool: tau_to < tau_from; other tokens are returned unchanged
+    key: tuple[float, ...] | None = None  # tau_from's values, kept on the host (set_timesteps sets it)
 
     def to(self, device: torch.device | str) -> StepCoefficients:
-        return StepCoefficients(*(getattr(self, f).to(device) for f in self.__dataclass_fields__))
+        tensors = (getattr(self, f).to(device) for f in self.__dataclass_fields__ if f != "key")
+        return StepCoefficients(*tensors, key=self.key)
 
 
 class RollingDiffusionScheduler:
@@ -117,10 +119,14 @@ class RollingDiffusionScheduler:
         self.rolling_schedule[-1] = self.rolling_times(torch.zeros(()))
         self.init_schedule[-1] = self.rolling_schedule[-1]
         # One StepCoefficients per network evaluation of each phase, in order.
-        self.rolling_steps = [self.coefficients(a, b) for a, b in zip(self.rolling_schedule[:-1],
-                                                                      self.rolling_schedule[1:], strict=True)]
-        self.init_steps = [self.coefficients(a, b) for a, b in zip(self.init_schedule[:-1],
-                                                                   self.init_schedule[1:], strict=True)]
+        self.rolling_steps = self._steps(self.rolling_schedule)
+        self.init_steps = self._steps(self.init_schedule)
+
+    def _steps(self, schedule: Tensor) -> list[StepCoefficients]:
+        steps = [self.coefficients(a, b) for a, b in zip(schedule[:-1], schedule[1:], strict=True)]
+        for c in steps:  # a host-side key, so a cache keyed on the row never reads a device tensor back
+            c.key = tuple(c.tau_from.tolist())
+        return steps
 
     @property
     def device(self) -> torch.device:
