@@ -149,6 +149,12 @@ def random_observation(features: dict[str, PolicyFeature]) -> dict[str, Tensor]:
             for k, ft in features.items()}
 
 
+def sleep_out_tick(elapsed: float, period: float) -> None:
+    """Sleep for the rest of a control tick of ``period`` s (none when back to back, or on an overrun)."""
+    if period > 0 and elapsed < period:
+        time.sleep(period - elapsed)
+
+
 def timed_calls(policy: nn.Module, counter: list[int], features: dict[str, PolicyFeature], n: int,
                 bar: tqdm, period: float = 0.0) -> tuple[list[float], list[int]]:
     """``n`` select_action calls; per-call wall time (ms) and network evaluations. ``period`` > 0: one
@@ -164,8 +170,7 @@ def timed_calls(policy: nn.Module, counter: list[int], features: dict[str, Polic
         times.append((end - start) * 1e3)
         nfes.append(counter[0] - before)
         bar.update(1)
-        if period > 0 and end - tick < period:
-            time.sleep(period - (end - tick))
+        sleep_out_tick(end - tick, period)
     return times, nfes
 
 
@@ -259,10 +264,8 @@ def machine_jitter(median_ms: float, n: int, period: float = 0.0) -> dict[str, f
         k = max(1, round(k * median_ms / float(np.median([work(k) for _ in range(25)]))))
     times = []
     for _ in range(n):
-        tick = time.perf_counter()
         times.append(work(k))
-        if period > 0 and time.perf_counter() - tick < period:
-            time.sleep(period - (time.perf_counter() - tick))
+        sleep_out_tick(times[-1] / 1e3, period)
     x = np.asarray(times)
     return {"matmuls": k, "p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
             "max": float(x.max())}

@@ -8,10 +8,10 @@ between runs), with the same weights on both sides:
 1. Image encoder, channels-last (``channels_last_inference=true``, the default) against the default
    layout: p50 / p99 ms of ``obs_encoder`` at batch 1.
 2. Keypoints ``select_action`` as shipped (each transformer layer's fused op called directly, on
-   weights stored ``(in, out)``-contiguous; scheduler scales precomputed in ``set_timesteps``) against
-   session 3's path (the same op on the modules' own weights; scales computed from the times at each
-   step) and against the ``nn.TransformerEncoder`` modules, which check ~20 conditions in Python
-   before calling that op.
+   weights stored ``(in, out)``-contiguous; scheduler scales precomputed in ``set_timesteps``), then
+   with those changes undone one at a time: the modules' own ``(out, in)`` weights; plus the scales
+   computed from the times at each step (session 3's path); plus the ``nn.TransformerEncoder``
+   modules, which check ~20 conditions in Python before calling that op.
 3. Keypoints ``select_action`` under the torch profiler: CPU time per call and the share spent inside
    the transformer layers, for the shipped 4-layer denoiser and a 2-layer one.
 

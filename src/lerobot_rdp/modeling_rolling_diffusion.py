@@ -170,22 +170,22 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
         """Run one phase: a network evaluation per step of the scheduler's ``rolling_steps`` or
         ``init_steps``."""
         for coefficients in steps:
-            tau_from = coefficients.tau_from
-            out = self.denoiser(window, tau_from.expand(window.shape[0], -1), cond,
-                                self._time_embedding(tau_from, window, coefficients.key))
+            out = self.denoiser(window, coefficients.tau_from.expand(window.shape[0], -1), cond,
+                                self._time_embedding(coefficients, window))
             step = self.scheduler.step_with(out, coefficients, window)
             window, self.last_prediction = step.prev_sample, step.pred_original_sample
         return window
 
-    def _time_embedding(self, tau_row: Tensor, like: Tensor, row_key: tuple | None = None) -> Tensor | None:
-        """The time embedding ``(1, W, D)`` of one schedule row, cached at inference: the same rows
-        come back every call. The key holds the row's values (``row_key``, the scheduler's host-side copy,
-        so an accelerator never syncs for it) and the embedding weights' storage and version counters,
-        so training steps, ``load_state_dict`` or ``.to()`` invalidate it."""
+    def _time_embedding(self, step: StepCoefficients, like: Tensor) -> Tensor | None:
+        """The time embedding ``(1, W, D)`` of one step's row ``tau_from``, cached at inference: the same
+        rows come back every call. The key holds the row's values (``step.key``, the scheduler's host-side
+        copy, so an accelerator never syncs for it) and the embedding weights' storage and version
+        counters, so training steps, ``load_state_dict`` or ``.to()`` invalidate it."""
         if self.training or torch.is_grad_enabled() or not hasattr(self.denoiser, "embed_time"):
             return None  # training, or a stand-in denoiser (tests) that embeds time itself
         weights = tuple((p.data_ptr(), p._version) for p in self.denoiser.time_embed.parameters())
-        key = (row_key if row_key is not None else tuple(tau_row.tolist()), like.device, like.dtype)
+        tau_row = step.tau_from
+        key = (step.key if step.key is not None else tuple(tau_row.tolist()), like.device, like.dtype)
         if weights != self._time_emb_weights:
             self._time_emb_cache, self._time_emb_weights = {}, weights
         if key not in self._time_emb_cache:
