@@ -8,10 +8,12 @@ between runs), with the same weights on both sides:
 1. Image encoder, channels-last (``channels_last_inference=true``, the default) against the default
    layout: p50 / p99 ms of ``obs_encoder`` at batch 1.
 2. Keypoints ``select_action`` as shipped (each transformer layer's fused op called directly, on
-   weights stored ``(in, out)``-contiguous; scheduler scales precomputed in ``set_timesteps``), then
-   with those changes undone one at a time: the modules' own ``(out, in)`` weights; plus the scales
-   computed from the times at each step (session 3's path); plus the ``nn.TransformerEncoder``
-   modules, which check ~20 conditions in Python before calling that op.
+   weights stored ``(in, out)``-contiguous; scheduler scales precomputed and folded in
+   ``set_timesteps``), then with those changes undone one at a time: the step unfolded into x0, eps
+   and the DDIM update from precomputed alpha / sigma (session 4's ~12 ops instead of 5); plus the
+   modules' own ``(out, in)`` weights; then the scales computed from the times at each step (as
+   session 3 did); plus the ``nn.TransformerEncoder`` modules, which check ~20 conditions in Python before
+   calling that op.
 3. Keypoints ``select_action`` under the torch profiler: CPU time per call and the share spent inside
    the transformer layers, for the shipped 4-layer denoiser and a 2-layer one.
 
@@ -30,6 +32,7 @@ from torch import Tensor
 from latency import ENCODER, HORIZON, N_ACTION_STEPS, N_OBS_STEPS, OUTPUT, SETTINGS, random_observation
 
 from lerobot_rdp import RollingDiffusionConfig, RollingDiffusionPolicy, RollingDiffusionScheduler
+from lerobot_rdp.rolling_scheduler import RollingStepOutput
 
 
 def make(setting: str, **overrides) -> RollingDiffusionPolicy:
@@ -81,15 +84,19 @@ def encoder_ab(calls: int) -> dict[str, np.ndarray]:
 
 def layers_ab(calls: int) -> dict[str, np.ndarray]:
     """The shipped path against what it replaced, one change at a time, on the same weights: the
-    weights' layout, the scheduler step fed the times instead of precomputed scales (``step_with``
-    seam), and the ``nn.TransformerEncoder`` modules instead of the fused op (``inference_layers``)."""
-    variants = {"shipped": (), "(out, in) weights": ("layout",),
-                "session 3: + scales per step": ("layout", "scales"),
+    unfolded step, the weights' layout, the scheduler step fed the times instead of precomputed scales
+    (both through the ``step_with`` seam), and the ``nn.TransformerEncoder`` modules instead of the fused
+    op (``inference_layers``)."""
+    variants = {"shipped": (), "session 4: step unfolded": ("unfold",),
+                "+ (out, in) weights": ("unfold", "layout"),
+                "+ scales computed per step": ("layout", "scales"),
                 "nn.TransformerEncoder": ("layout", "scales", "modules")}
     policies = {}
     for name, undo in variants.items():
         policy = policies[name] = make("keypoints")
         den, sched = policy.denoiser, policy.scheduler
+        if "unfold" in undo:
+            sched.step_with = unfolded_step(sched)
         if "layout" in undo:
             for weight in den.layer_linear_weights():
                 weight.data = weight.data.contiguous()
@@ -99,6 +106,22 @@ def layers_ab(calls: int) -> dict[str, np.ndarray]:
         if "modules" in undo:
             den.inference_layers = den.encoder.__call__
     return interleaved({name: cycling(p.select_action, "keypoints") for name, p in policies.items()}, calls)
+
+
+def unfolded_step(sched: RollingDiffusionScheduler) -> Callable:
+    """Session 4's ``step_with``: alpha / sigma at both ends precomputed per step, then x0, eps and the
+    DDIM update as separate ops (the shipped step folds them into per-token scales)."""
+    scales: dict[tuple, list[Tensor]] = {}
+
+    def step_with(out: Tensor, c, x: Tensor) -> RollingStepOutput:
+        if c.key not in scales:
+            scales[c.key] = [s.unsqueeze(-1) for s in (*sched.alpha_sigma(c.tau_from),
+                                                       *sched.alpha_sigma(c.tau_to))]
+        alpha_from, sigma_from, alpha_to, sigma_to = scales[c.key]
+        x0, eps = sched._predict(out, x, alpha_from, sigma_from)
+        return RollingStepOutput(torch.where(c.moving, alpha_to * x0 + sigma_to * eps, x), x0)
+
+    return step_with
 
 
 def layer_share(n_layers: int, calls: int) -> tuple[float, float]:

@@ -141,8 +141,9 @@ def test_oracle_loop_reproduces_trajectory(schedule, prediction, steps, k_init):
 @pytest.mark.parametrize("schedule,prediction", [("cosine", "sample"), ("cosine", "v_prediction"),
                                                  ("squaredcos_cap_v2", "epsilon")])
 def test_precomputed_steps_equal_the_general_step(schedule, prediction):
-    """The policy steps with ``rolling_steps`` / ``init_steps``, computed once in set_timesteps; they must
-    give what ``step`` computes from the time rows."""
+    """The policy steps with ``rolling_steps`` / ``init_steps``, computed once in set_timesteps and folded
+    into per-token scales; they must give what ``step`` computes from the time rows, and the DDIM update
+    written out from the clean and noise estimates."""
     s = RollingDiffusionScheduler(W, noise_schedule=schedule, prediction_type=prediction,
                                   num_inference_steps=2, num_init_steps=5)
     for rows, steps in ((s.rolling_schedule, s.rolling_steps), (s.init_schedule, s.init_steps)):
@@ -152,6 +153,12 @@ def test_precomputed_steps_equal_the_general_step(schedule, prediction):
             want = s.step(out, rows[k].expand(3, -1), rows[k + 1], x)
             got = s.step_with(out, c, x)
             torch.testing.assert_close(got.prev_sample, want.prev_sample, rtol=1e-6, atol=1e-6)
+            # The folded scales against the textbook DDIM update, through predict_original's own path.
+            x0, eps = s.predict_original(out, x, rows[k].expand(3, -1))
+            alpha_to, sigma_to = (v[..., None] for v in s.alpha_sigma(rows[k + 1].expand(3, -1)))
+            ddim = torch.where(c.moving, alpha_to * x0 + sigma_to * eps, x)
+            torch.testing.assert_close(got.prev_sample, ddim, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(got.pred_original_sample, x0, rtol=1e-5, atol=1e-5)
             still = ~c.moving[:, 0]
             assert torch.equal(got.prev_sample[:, still], x[:, still])  # unmoved tokens: bit for bit
             assert c.key == tuple(rows[k].tolist())  # the host-side key of the row

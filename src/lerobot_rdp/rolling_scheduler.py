@@ -40,15 +40,19 @@ class RollingStepOutput:
 
 @dataclass
 class StepCoefficients:
-    """The per-token scales of one step between two time rows. ``set_timesteps`` computes them once for
+    """The per-token scales of one step between two time rows, folded so that a step is a handful of
+    elementwise ops: ``x0 = x0_from_sample * sample + x0_from_output * model_output`` (just the output
+    under ``prediction_type="sample"``), then ``prev = alpha_to * clip(x0) + prev_from_sample * sample +
+    prev_from_output * model_output`` on the moving tokens. ``set_timesteps`` computes them once for
     every step of both phases, so a control step spends no time on the noise schedule."""
 
     tau_from: Tensor  # (..., W)
     tau_to: Tensor
-    alpha_from: Tensor  # (..., W, 1), and the same for the three below
-    sigma_from: Tensor
+    x0_from_sample: Tensor  # (..., W, 1), and the same for the four below
+    x0_from_output: Tensor
     alpha_to: Tensor
-    sigma_to: Tensor
+    prev_from_sample: Tensor  # sigma_to times the noise estimate's scale on the sample
+    prev_from_output: Tensor  # ... and on the model output
     moving: Tensor  # bool: tau_to < tau_from; other tokens are returned unchanged
     key: tuple[float, ...] | None = None  # tau_from's values, kept on the host (set_timesteps sets it)
 
@@ -206,10 +210,26 @@ class RollingDiffusionScheduler:
     def coefficients(self, tau_from: Tensor, tau_to: Tensor) -> StepCoefficients:
         """The scales of a step from ``tau_from`` to ``tau_to`` (broadcastable to each other)."""
         tau_from, tau_to = torch.broadcast_tensors(tau_from, tau_to.to(tau_from.device))
-        alpha_from, sigma_from = (x.unsqueeze(-1) for x in self.alpha_sigma(tau_from))
+        alpha, sigma = (x.unsqueeze(-1) for x in self.alpha_sigma(tau_from))
         alpha_to, sigma_to = (x.unsqueeze(-1) for x in self.alpha_sigma(tau_to))
-        return StepCoefficients(tau_from, tau_to, alpha_from, sigma_from, alpha_to, sigma_to,
-                                (tau_to < tau_from).unsqueeze(-1))
+        moving = (tau_to < tau_from).unsqueeze(-1)
+        zero, one = torch.zeros_like(alpha), torch.ones_like(alpha)
+        # x0 and eps as linear maps of (sample, model_output), from sample = alpha x0 + sigma eps.
+        if self.prediction_type == "epsilon":
+            x0_s, x0_o = 1 / alpha, -sigma / alpha
+            eps_s, eps_o = zero, one
+        elif self.prediction_type == "v_prediction":
+            x0_s, x0_o = alpha, -sigma
+            eps_s, eps_o = sigma, alpha
+        else:  # where sigma = 0 the token is clean and no step moves it, so eps is never used there
+            safe = sigma.clamp(min=1e-12)
+            x0_s, x0_o = zero, one
+            eps_s = torch.where(sigma > 0, 1 / safe, zero)
+            eps_o = torch.where(sigma > 0, -alpha / safe, zero)
+        return StepCoefficients(
+            tau_from, tau_to, x0_s, x0_o, torch.where(moving, alpha_to, zero),
+            torch.where(moving, sigma_to * eps_s, zero), torch.where(moving, sigma_to * eps_o, zero), moving,
+        )
 
     def predict_original(self, model_output: Tensor, sample: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
         """Clean-window and noise estimates ``(x0_hat, eps_hat)`` from the denoiser's output."""
@@ -242,11 +262,19 @@ class RollingDiffusionScheduler:
 
     def step_with(self, model_output: Tensor, coefficients: StepCoefficients,
                   sample: Tensor) -> RollingStepOutput:
-        """``step`` with precomputed scales, e.g. one of ``rolling_steps`` / ``init_steps``."""
+        """``step`` with precomputed scales, e.g. one of ``rolling_steps`` / ``init_steps``: five
+        elementwise ops under ``prediction_type="sample"``, seven otherwise."""
         c = coefficients
-        x0, eps = self._predict(model_output, sample, c.alpha_from, c.sigma_from)
-        prev = torch.where(c.moving, c.alpha_to * x0 + c.sigma_to * eps, sample)
-        return RollingStepOutput(prev_sample=prev, pred_original_sample=x0)
+        if self.prediction_type == "sample":
+            x0 = model_output
+        else:
+            x0 = torch.addcmul(c.x0_from_sample * sample, c.x0_from_output, model_output)
+        if self.clip_sample:
+            x0 = x0.clamp(-self.clip_sample_range, self.clip_sample_range)
+        # eps comes from the unclipped estimate, as in diffusers' DDIM step.
+        prev = torch.addcmul(torch.addcmul(c.alpha_to * x0, c.prev_from_sample, sample),
+                             c.prev_from_output, model_output)
+        return RollingStepOutput(prev_sample=torch.where(c.moving, prev, sample), pred_original_sample=x0)
 
     def shift(self, window: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
         """Pop the clean first action and append ``noise`` (``(B, A)``) at tau = 1.
