@@ -3,7 +3,7 @@
 Run (from the repository root, in the project's venv)::
 
     python benchmarks/latency.py [--settings image keypoints] [--calls 400] [--threads 2] \
-        [--dp-ddpm-chunks 3] [--rate HZ] [--out-dir benchmarks/results]
+        [--dp-ddpm-chunks 3] [--rate HZ] [--device cpu] [--out-dir benchmarks/results]
     # quick smoke test: --calls 24 --dp-ddpm-chunks 1 (--warmup N and --policies ... trim it further)
 
 Time it on a quiet machine: with --threads equal to the free cores, any other busy process makes
@@ -24,14 +24,16 @@ Measured per policy: network evaluations (NFE) per action, counted by a forward 
 over the steady-state calls; mean compute per action; the first call after ``reset()`` (RDP's one-off
 init phase) separately; parameter counts; and the machine's own jitter: the p99 / p50 of a fixed
 workload sized to RDP's back-to-back median, timed the same way (paced too, under ``--rate``).
-Protocol: random weights (seeded), eval(), inference_mode, B = 1, ``--threads`` torch threads, cpu;
-reset + warm-up calls, then reset again and time every call.
+Protocol: random weights (seeded), eval(), inference_mode, B = 1, ``--threads`` torch threads, on
+``--device`` (cpu by default; on an accelerator every call is timed up to a synchronize, so its time
+is the whole compute); reset + warm-up calls, then reset again and time every call.
 Normalised random observations go straight into ``select_action`` (LeRobot's processors are skipped:
 they cost the same for every policy). By default the calls run back to back; ``--rate HZ`` paces them
 like a control loop (sleep until the next tick, as ``lerobot-rollout`` does at ``--fps``), which lets the
 CPU idle between calls and is slower on a VM. Writes OUT_DIR/latency_<setting>.json (raw per-call
 latencies included) and OUT_DIR/latency.png; a paced run adds ``_<HZ>hz`` to the names, ``--threads``
-other than 2 adds ``_<N>thr``, and a plot of one setting is named after it.
+other than 2 adds ``_<N>thr``, a device other than the CPU adds ``_<type>`` (``_cuda``), and a plot of
+one setting is named after it.
 """
 
 from __future__ import annotations
@@ -105,23 +107,24 @@ def n_params(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def make_rdp(features: dict[str, PolicyFeature], arch: dict[str, int]) -> tuple[nn.Module, nn.Module]:
-    cfg = RollingDiffusionConfig(input_features=features, output_features=OUTPUT, device="cpu",
+def make_rdp(features: dict[str, PolicyFeature], arch: dict[str, int],
+             device: str = "cpu") -> tuple[nn.Module, nn.Module]:
+    cfg = RollingDiffusionConfig(input_features=features, output_features=OUTPUT, device=device,
                                  horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
                                  **ENCODER, **arch)
-    policy = RollingDiffusionPolicy(cfg)
+    policy = RollingDiffusionPolicy(cfg).to(device)
     policy.set_inference_steps(1)  # S = 1 (already the default); K_init stays at the config's 16
     return policy, policy.denoiser
 
 
 def make_dp(features: dict[str, PolicyFeature], scheduler: str, steps: int,
-            down_dims: tuple[int, ...] = (512, 1024, 2048)) -> tuple[nn.Module, nn.Module]:
-    cfg = DiffusionConfig(input_features=features, output_features=OUTPUT, device="cpu",
+            down_dims: tuple[int, ...] = (512, 1024, 2048), device: str = "cpu") -> tuple[nn.Module, nn.Module]:
+    cfg = DiffusionConfig(input_features=features, output_features=OUTPUT, device=device,
                           horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
                           drop_n_last_frames=HORIZON - N_ACTION_STEPS - N_OBS_STEPS + 1,
                           down_dims=down_dims, noise_scheduler_type=scheduler, num_train_timesteps=100,
                           num_inference_steps=steps, **ENCODER)
-    policy = DiffusionPolicy(cfg)
+    policy = DiffusionPolicy(cfg).to(device)
     if hasattr(policy.diffusion, "rgb_encoder"):  # the same conv layout as RDP's eval mode
         policy.diffusion.rgb_encoder.to(memory_format=torch.channels_last)
         policy.diffusion.rgb_encoder.register_forward_pre_hook(
@@ -142,11 +145,17 @@ def matched_down_dims(features: dict[str, PolicyFeature], target: int) -> tuple[
     return best
 
 
-def random_observation(features: dict[str, PolicyFeature]) -> dict[str, Tensor]:
+def random_observation(features: dict[str, PolicyFeature], device: str = "cpu") -> dict[str, Tensor]:
     """Normalised observations: images ~ N(0, 1) (MEAN_STD), states ~ U(-1, 1) (MIN_MAX)."""
-    return {k: torch.randn(1, *ft.shape) if ft.type is FeatureType.VISUAL
-            else torch.rand(1, *ft.shape) * 2 - 1
+    return {k: torch.randn(1, *ft.shape, device=device) if ft.type is FeatureType.VISUAL
+            else torch.rand(1, *ft.shape, device=device) * 2 - 1
             for k, ft in features.items()}
+
+
+def synchronize(device: str) -> None:
+    """Wait for the device's queued work, so a call's time is its whole compute (no-op on the CPU)."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 def sleep_out_tick(elapsed: float, period: float) -> None:
@@ -156,16 +165,18 @@ def sleep_out_tick(elapsed: float, period: float) -> None:
 
 
 def timed_calls(policy: nn.Module, counter: list[int], features: dict[str, PolicyFeature], n: int,
-                bar: tqdm, period: float = 0.0) -> tuple[list[float], list[int]]:
+                bar: tqdm, period: float = 0.0, device: str = "cpu") -> tuple[list[float], list[int]]:
     """``n`` select_action calls; per-call wall time (ms) and network evaluations. ``period`` > 0: one
     call per tick, sleeping out the rest of it (an overrun starts the next tick at once)."""
     times, nfes = [], []
     for _ in range(n):
         tick = time.perf_counter()  # the tick holds the observation's making too, as a robot's would
-        obs = random_observation(features)
+        obs = random_observation(features, device)
+        synchronize(device)
         before = counter[0]
         start = time.perf_counter()
         policy.select_action(obs)
+        synchronize(device)  # an accelerator's action is ready only now
         end = time.perf_counter()
         times.append((end - start) * 1e3)
         nfes.append(counter[0] - before)
@@ -175,16 +186,17 @@ def timed_calls(policy: nn.Module, counter: list[int], features: dict[str, Polic
 
 
 def benchmark(name: str, description: str, policy: nn.Module, denoiser: nn.Module,
-              features: dict[str, PolicyFeature], warmup: int, steady: int, period: float = 0.0) -> Result:
+              features: dict[str, PolicyFeature], warmup: int, steady: int, period: float = 0.0,
+              device: str = "cpu") -> Result:
     policy.eval()
     counter = [0]
     hook = denoiser.register_forward_hook(lambda *_: counter.__setitem__(0, counter[0] + 1))
     with torch.inference_mode(), tqdm(total=warmup + 1 + steady, desc=f"{name:>14}", leave=False) as bar:
         policy.reset()
-        warm_ms, _ = timed_calls(policy, counter, features, warmup, bar, period)
+        warm_ms, _ = timed_calls(policy, counter, features, warmup, bar, period, device)
         policy.reset()
-        first_ms, first_nfe = timed_calls(policy, counter, features, 1, bar, period)
-        steady_ms, steady_nfe = timed_calls(policy, counter, features, steady, bar, period)
+        first_ms, first_nfe = timed_calls(policy, counter, features, 1, bar, period, device)
+        steady_ms, steady_nfe = timed_calls(policy, counter, features, steady, bar, period, device)
     hook.remove()
     return Result(name, description, n_params(policy), n_params(denoiser), first_ms[0], first_nfe[0],
                   steady_ms, steady_nfe, warm_ms, round(os.getloadavg()[0], 2))
@@ -195,29 +207,31 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     steady = math.ceil(args.calls / N_ACTION_STEPS) * N_ACTION_STEPS  # whole chunks: exact DP NFE/action
     ddpm_steady = args.dp_ddpm_chunks * N_ACTION_STEPS
     torch.manual_seed(args.seed)
-    rdp, rdp_den = make_rdp(feats, shipped_architecture(setting))
+    dev = args.device
+    rdp, rdp_den = make_rdp(feats, shipped_architecture(setting), dev)
     dims = matched_down_dims(feats, n_params(rdp_den))
     rdp_desc = (f"S={rdp.config.num_inference_steps}, K_init={rdp.config.num_init_steps}, "
                 f"{rdp.config.n_layers}x{rdp.config.dim_model} transformer")
     small_desc = f"down_dims ({','.join(map(str, dims))})"
     specs = [  # name, description, builder, warm-up calls, steady calls
         ("RDP", rdp_desc, lambda: (rdp, rdp_den), args.warmup, steady),
-        ("DP-DDIM10", "down_dims (512,1024,2048)", lambda: make_dp(feats, "DDIM", 10), args.warmup, steady),
-        ("DP-DDPM100", "down_dims (512,1024,2048)", lambda: make_dp(feats, "DDPM", 100), min(args.warmup, 1),
-         ddpm_steady),
-        ("DP-DDIM10-small", small_desc, lambda: make_dp(feats, "DDIM", 10, dims), args.warmup, steady),
+        ("DP-DDIM10", "down_dims (512,1024,2048)", lambda: make_dp(feats, "DDIM", 10, device=dev), args.warmup,
+         steady),
+        ("DP-DDPM100", "down_dims (512,1024,2048)", lambda: make_dp(feats, "DDPM", 100, device=dev),
+         min(args.warmup, 1), ddpm_steady),
+        ("DP-DDIM10-small", small_desc, lambda: make_dp(feats, "DDIM", 10, dims, dev), args.warmup, steady),
     ]
     results = []
     for name, desc, build, warm, n in [s for s in specs if s[0] == "RDP" or s[0] in args.policies]:
         torch.manual_seed(args.seed)
         policy, den = build()
-        results.append(benchmark(name, desc, policy, den, feats, warm, n, args.period))
+        results.append(benchmark(name, desc, policy, den, feats, warm, n, args.period, dev))
         if name == "RDP":  # the work the machine-jitter reference is sized to: RDP's back-to-back cost
             size_ms = results[-1].stat("p50") if not args.period else float(np.median(
-                benchmark(name, desc, policy, den, feats, warm, 50).steady_ms))
+                benchmark(name, desc, policy, den, feats, warm, 50, device=dev).steady_ms))
         del policy, den
     names = [r.name for r in results]
-    jitter = machine_jitter(size_ms, steady, args.period)
+    jitter = machine_jitter(size_ms, steady, args.period, dev)
     notes = [
         f"steady = {steady} calls after the first call following reset() (--calls rounded up to whole "
         f"{N_ACTION_STEPS}-action chunks), after {args.warmup} warm-up calls and a second reset().",
@@ -246,16 +260,18 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     return results, notes, jitter
 
 
-def machine_jitter(median_ms: float, n: int, period: float = 0.0) -> dict[str, float]:
+def machine_jitter(median_ms: float, n: int, period: float = 0.0, device: str = "cpu") -> dict[str, float]:
     """p50 / p99 of a fixed workload (a loop of 256x256 matmuls) sized to ``median_ms``, timed like the
     policies (``n`` calls, same pacing). The same work every call: its tail is the machine's, not a
     policy's, and says how far below a p99 target a policy's median has to sit on this machine."""
-    a = torch.randn(256, 256)
+    a = torch.randn(256, 256, device=device)
 
     def work(k: int) -> float:
+        synchronize(device)
         start = time.perf_counter()
         for _ in range(k):
             torch.mm(a, a)
+        synchronize(device)
         return (time.perf_counter() - start) * 1e3
 
     per_matmul = float(np.median([work(20) for _ in range(15)])) / 20
@@ -310,10 +326,12 @@ def check_targets(setting: str, results: list[Result]) -> list[tuple[str, bool]]
     return checks
 
 
-def machine_info(threads: int) -> dict[str, str | int | float]:
+def machine_info(threads: int, device: str = "cpu") -> dict[str, str | int | float]:
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor() or "unknown")
-    return {"date": dt.datetime.now().isoformat(timespec="seconds"), "cpu": cpu,
+    accelerator = torch.cuda.get_device_name(device) if torch.device(device).type == "cuda" else "none"
+    return {"date": dt.datetime.now().isoformat(timespec="seconds"), "cpu": cpu, "device": device,
+            "accelerator": accelerator,
             "logical_cpus": os.cpu_count() or 0,
             "load_avg_1min": round(os.getloadavg()[0], 2), "torch": torch.__version__,
             "threads": threads, "python": platform.python_version()}
@@ -349,12 +367,20 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--rate", type=float, default=0.0,
                    help="pace the calls at this many Hz, like a control loop (default: back to back)")
+    p.add_argument("--device", default="cpu",
+                   help="torch device for every policy, e.g. cuda (each call is timed to a synchronize)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=Path("benchmarks/results"))
     args = p.parse_args()
     if args.rate < 0:
         p.error(f"--rate must be >= 0 Hz (0: back to back), got {args.rate}")
     args.period = 1.0 / args.rate if args.rate else 0.0  # seconds per tick; 0: back to back
+    try:
+        kind = torch.device(args.device).type
+    except RuntimeError as err:
+        p.error(f"--device: {err}")
+    if kind == "cuda" and not torch.cuda.is_available():
+        p.error(f"--device {args.device}: torch sees no CUDA device on this machine")
     return args
 
 
@@ -362,7 +388,7 @@ def main() -> None:
     args = parse_args()
     torch.set_num_threads(args.threads)
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    info = machine_info(args.threads)
+    info = machine_info(args.threads, args.device)
     print(" | ".join(f"{k}: {v}" for k, v in info.items()))
     if os.getloadavg()[0] > 0.5:
         print("WARNING: the machine is busy (1-min load average > 0.5). Latencies will be inflated; with "
@@ -371,7 +397,8 @@ def main() -> None:
     all_results, all_ok = {}, True
     # Paced or other-thread-count runs never overwrite the default (back to back, 2 threads) results.
     period_ms = args.period * 1e3
-    suffix = (f"_{args.rate:g}hz" if args.rate else "") + (f"_{args.threads}thr" if args.threads != 2 else "")
+    suffix = ((f"_{args.rate:g}hz" if args.rate else "") + (f"_{args.threads}thr" if args.threads != 2 else "")
+              + (f"_{torch.device(args.device).type}" if torch.device(args.device).type != "cpu" else ""))
     for setting in args.settings:
         results, notes, jitter = run_setting(setting, args)
         all_results[setting] = results

@@ -44,14 +44,18 @@ def make(setting: str, **overrides) -> RollingDiffusionPolicy:
 
 
 def interleaved(fns: dict[str, Callable[[], object]], calls: int, rounds: int = 6) -> dict[str, np.ndarray]:
-    """Per-call ms of each function, ``calls`` each, alternating in ``rounds`` blocks after a warm-up."""
+    """Per-call ms of each function, ``calls`` each, alternating in ``rounds`` blocks after a warm-up.
+    Each round starts with the next function, so none always runs first (that one runs measurably slower
+    on this VM)."""
     times = {name: [] for name in fns}
+    names = list(fns)
     with torch.inference_mode():
         for fn in fns.values():
             for _ in range(5):
                 fn()
-        for _ in range(rounds):
-            for name, fn in fns.items():
+        for r in range(rounds):
+            for name in names[r % len(names):] + names[:r % len(names)]:
+                fn = fns[name]
                 for _ in range(calls // rounds):
                     t0 = time.perf_counter()
                     fn()
