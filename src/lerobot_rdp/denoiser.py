@@ -88,7 +88,7 @@ class RollingTransformerDenoiser(nn.Module):
 
 def _fused_layer(layer: nn.TransformerEncoderLayer, x: Tensor) -> Tensor:
     """The op ``nn.TransformerEncoderLayer`` itself dispatches to at inference (its "fast path"),
-    called without the ~20 Python checks in front of it: skipping them takes 15-20% off a keypoints
+    called without the ~20 Python checks in front of it: skipping them takes 15-22% off a keypoints
     ``select_action`` on the 2-core VM (benchmarks/profile_rdp.py). The checks hold by construction
     here: eval mode, no grad, no mask, batch-first, one packed QKV projection; the activation and the
     norm placement are read from the layer, as its own fast path does."""
