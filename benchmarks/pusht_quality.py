@@ -8,8 +8,10 @@ Both policies are trained with `lerobot-train` on the same imported Push-T data 
 batch size, seed and observation encoder, then evaluated with `lerobot-eval` on gym-pusht: the same
 `--episodes` per evaluation seed, for each of `--eval-seeds`. It prints avg_max_reward and pc_success
 (mean and spread over seeds), then sweeps RDP's inference knobs without retraining (S in {1, 2, 4},
-two K_init, on the first evaluation seed) against their measured per-call latency. Runs go under
-outputs/quality/; a finished training run there is reused, never overwritten.
+two K_init, on the first evaluation seed) against their per-call latency, measured together at the
+end. Runs go under outputs/quality/; a finished training run there is reused, never overwritten, and
+so is an evaluation made by the same checkpoint and the same plugin code (RDP's are keyed on a hash of
+the plugin's source).
 """
 
 from __future__ import annotations
@@ -88,13 +90,34 @@ def evaluate(ckpt: Path, tag: str, args: argparse.Namespace, out: Path, override
             "episodes": sum(o["n_episodes"] for o in per_seed)}
 
 
-def rdp_latency_ms(ckpt: Path, steps: int, k_init: int) -> float:
+def plugin_code_hash() -> str:
+    """A short hash of the installed plugin's source: an RDP evaluation is reused only by the code that
+    made it, so an upgrade (or an edit) re-evaluates instead of reporting the old code's score."""
+    import lerobot_rdp
+
+    root = Path(lerobot_rdp.__file__).parent
+    digest = hashlib.sha1()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:8]
+
+
+def sweep_latencies_ms(ckpt: Path, configs: list[tuple[int, int]], calls: int = 300,
+                       rounds: int = 6) -> list[float]:
+    """Median ``select_action`` ms of each (S, K_init), measured together after the evaluations: calls in
+    rounds, each round starting with the next configuration, so the VM's drift hits all of them alike."""
     from lerobot_rdp import RollingDiffusionPolicy
     from lerobot_rdp.timing import select_action_latencies_ms
 
-    policy = RollingDiffusionPolicy.from_pretrained(ckpt)
-    policy.set_inference_steps(steps, k_init)
-    return float(np.median(select_action_latencies_ms(policy)))
+    policies = []
+    for steps, k_init in configs:
+        policies.append(RollingDiffusionPolicy.from_pretrained(ckpt))
+        policies[-1].set_inference_steps(steps, k_init)
+    times: list[list[float]] = [[] for _ in configs]
+    for r in range(rounds):
+        for i in [(r + j) % len(configs) for j in range(len(configs))]:
+            times[i].extend(select_action_latencies_ms(policies[i], calls // rounds))
+    return [float(np.median(t)) for t in times]
 
 
 def main() -> None:
@@ -123,19 +146,24 @@ def main() -> None:
     # checkpoint's.
     tag = "rdp" if args.rdp_checkpoint is None else \
         "rdp_" + hashlib.sha1(str(args.rdp_checkpoint.resolve()).encode()).hexdigest()[:8]
-    rows = {"RDP (S=1)": evaluate(rdp, tag, args, out), "DP DDIM-10": evaluate(dp, "dp", args, out)}
+    code = plugin_code_hash()  # RDP's evaluations are cached per plugin version; DP's are LeRobot's
+    rows = {"RDP (S=1)": evaluate(rdp, f"{tag}_code{code}", args, out),
+            "DP DDIM-10": evaluate(dp, "dp", args, out)}
     sweep = []
     if not args.no_sweep:
-        for k_init in args.k_init:
-            for s in (1, 2, 4):
-                over = [f"--policy.num_inference_steps={s}", f"--policy.num_init_steps={k_init}"]
-                # One evaluation seed per sweep point keeps the sweep within the CPU budget.
-                res = evaluate(rdp, f"{tag}_S{s}_K{k_init}", args, out, over, seeds=args.eval_seeds[:1])
-                sweep.append({"S": s, "K_init": k_init, "latency_ms_p50": rdp_latency_ms(rdp, s, k_init), **res})
+        configs = [(s, k_init) for k_init in args.k_init for s in (1, 2, 4)]
+        for s, k_init in configs:
+            over = [f"--policy.num_inference_steps={s}", f"--policy.num_init_steps={k_init}"]
+            # One evaluation seed per sweep point keeps the sweep within the CPU budget.
+            res = evaluate(rdp, f"{tag}_code{code}_S{s}_K{k_init}", args, out, over, seeds=args.eval_seeds[:1])
+            sweep.append({"S": s, "K_init": k_init, **res})
+        for row, ms in zip(sweep, sweep_latencies_ms(rdp, configs), strict=True):
+            row["latency_ms_p50"] = ms
 
     report = {"variant": args.variant, "steps": args.steps, "batch_size": args.batch_size, "seed": args.seed,
               "eval_seeds": args.eval_seeds, "episodes_per_seed": args.episodes, "policies": rows, "sweep": sweep,
-              "date": time.strftime("%Y-%m-%d"), "rdp_checkpoint": str(rdp), "dp_checkpoint": str(dp)}
+              "date": time.strftime("%Y-%m-%d"), "rdp_checkpoint": str(rdp), "dp_checkpoint": str(dp),
+              "plugin_code": code}
     # Named by the RDP tag too, so scoring another checkpoint never replaces the shipped config's report.
     report_path = out / ("quality.json" if tag == "rdp" else f"quality_{tag}.json")
     report_path.write_text(json.dumps(report, indent=2))
