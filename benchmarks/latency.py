@@ -376,11 +376,12 @@ def parse_args() -> argparse.Namespace:
         p.error(f"--rate must be >= 0 Hz (0: back to back), got {args.rate}")
     args.period = 1.0 / args.rate if args.rate else 0.0  # seconds per tick; 0: back to back
     try:
-        kind = torch.device(args.device).type
+        device = torch.device(args.device)
     except RuntimeError as err:
         p.error(f"--device: {err}")
-    if kind == "cuda" and not torch.cuda.is_available():
-        p.error(f"--device {args.device}: torch sees no CUDA device on this machine")
+    if device.type == "cuda" and (not torch.cuda.is_available() or (device.index or 0) >= torch.cuda.device_count()):
+        p.error(f"--device {args.device}: torch sees no such CUDA device on this machine "
+                f"({torch.cuda.device_count()} found)")
     return args
 
 

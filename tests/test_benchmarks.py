@@ -1,0 +1,37 @@
+"""The latency benchmark runs as its docstring says, and counts what the README reports: one network
+evaluation per action for RDP in steady state, K_init on the first call, counted by a forward hook."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from conftest import REPO
+
+pytestmark = pytest.mark.slow
+
+
+def test_latency_benchmark_counts_one_evaluation_per_action(tmp_path):
+    cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--settings", "keypoints",
+           "--policies", "RDP", "--calls", "16", "--warmup", "2", "--threads", "1", "--out-dir", str(tmp_path)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert run.returncode == 0, run.stderr[-2000:]
+    report = json.loads((tmp_path / "latency_keypoints_1thr.json").read_text())
+    (rdp,) = report["policies"]
+    assert rdp["name"] == "RDP"
+    assert rdp["steady_nfe"] == [1] * 16 and rdp["nfe"] == 1.0  # the hook saw one evaluation per call
+    assert rdp["first_call_nfe"] == 16  # the init phase, K_init = 16, once after reset()
+    assert len(rdp["steady_ms"]) == 16 and 0 < rdp["p50"] <= rdp["p99"] <= rdp["max"]
+    assert report["machine"]["device"] == "cpu" and report["machine"]["threads"] == 1
+    assert (tmp_path / "latency_keypoints_1thr.png").stat().st_size > 0
+    assert "PASS: RDP steady NFE/action == 1" in run.stdout
+
+
+def test_latency_benchmark_refuses_a_missing_device(tmp_path):
+    cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--device", "cuda:7", "--out-dir", str(tmp_path)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert run.returncode == 2 and "torch sees no such CUDA device" in run.stderr
+    assert not any(tmp_path.iterdir())  # nothing written
