@@ -13,8 +13,8 @@ Settings: "image" (Push-T image: observation.image (3, 96, 96) + observation.sta
 "keypoints" (observation.state (2,) + observation.environment_state (16,)); action (2,) in both.
 Policies, all with the same observation encoder (ResNet18 from scratch, GroupNorm, 84x84 centre crop in
 eval, 32 spatial-softmax keypoints) and horizon 16 / n_action_steps 8 / n_obs_steps 2:
-RDP (S = 1 evaluation per action, K_init = 16, the denoiser of configs/pusht_<setting>.json), DP
-DDIM-10 and DP DDPM-100 at Push-T size (down_dims (512, 1024, 2048)), and DP DDIM-10 with down_dims
+RDP (S = 1 evaluation per action, K_init = 16, the denoiser and inference_threads of
+configs/pusht_<setting>.json), DP DDIM-10 and DP DDPM-100 at Push-T size (down_dims (512, 1024, 2048)), and DP DDIM-10 with down_dims
 shrunk until its U-Net has about as many parameters as RDP's denoiser ("matched"). The encoder's
 convolutions run channels-last in every policy (RDP does so in eval mode; the benchmark converts DP's
 encoder the same way).
@@ -73,15 +73,17 @@ SETTINGS: dict[str, dict[str, PolicyFeature]] = {
 }
 POLICIES = ["RDP", "DP-DDIM10", "DP-DDPM100", "DP-DDIM10-small"]
 OUTPUT = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
-# RDP's denoiser as shipped for each setting (configs/pusht_<setting>.json); the rest is the default.
-ARCH_FIELDS = ("dim_model", "n_heads", "n_layers", "dim_feedforward", "diffusion_step_embed_dim")
+# RDP's denoiser and inference threads as shipped for each setting (configs/pusht_<setting>.json); the
+# rest is the default.
+SHIPPED_FIELDS = ("dim_model", "n_heads", "n_layers", "dim_feedforward", "diffusion_step_embed_dim",
+                  "inference_threads")
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
-def shipped_architecture(setting: str) -> dict[str, int]:
+def shipped_fields(setting: str) -> dict[str, int]:
     path = CONFIGS / f"pusht_{setting}.json"
     policy = json.loads(path.read_text())["policy"] if path.exists() else {}
-    return {k: policy[k] for k in ARCH_FIELDS if k in policy}
+    return {k: policy[k] for k in SHIPPED_FIELDS if k in policy}
 
 
 @dataclass
@@ -208,10 +210,11 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     ddpm_steady = args.dp_ddpm_chunks * N_ACTION_STEPS
     torch.manual_seed(args.seed)
     dev = args.device
-    rdp, rdp_den = make_rdp(feats, shipped_architecture(setting), dev)
+    rdp, rdp_den = make_rdp(feats, shipped_fields(setting), dev)
     dims = matched_down_dims(feats, n_params(rdp_den))
     rdp_desc = (f"S={rdp.config.num_inference_steps}, K_init={rdp.config.num_init_steps}, "
-                f"{rdp.config.n_layers}x{rdp.config.dim_model} transformer")
+                f"{rdp.config.n_layers}x{rdp.config.dim_model} transformer"
+                + (f", inference_threads={rdp.config.inference_threads}" if rdp.config.inference_threads else ""))
     small_desc = f"down_dims ({','.join(map(str, dims))})"
     specs = [  # name, description, builder, warm-up calls, steady calls
         ("RDP", rdp_desc, lambda: (rdp, rdp_den), args.warmup, steady),
@@ -243,6 +246,9 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
         "the ResNet's convolutions run channels-last in every policy (RDP's eval-mode default, applied to "
         "DP's encoder by this benchmark).",
     ]
+    if rdp.config.inference_threads and rdp.config.inference_threads != args.threads:
+        notes.append(f"RDP's shipped config sets inference_threads={rdp.config.inference_threads}: its calls use "
+                     f"that many of the process's {args.threads} torch threads; DP's use all {args.threads}.")
     if "DP-DDIM10-small" in names:
         notes.append(f"DP-DDIM10-small: down_dims {dims} = closest U-Net size to RDP's denoiser (multiples of "
                      "n_groups = 8); the observation encoder is identical, so totals differ by the denoisers only.")

@@ -1,8 +1,10 @@
 """The inference-only shortcuts change speed, never results: channels-last convolutions in eval mode,
-the cached per-row time embedding, the transformer layers' fused op and their weights' layout."""
+the cached per-row time embedding, the transformer layers' fused op and their weights' layout, and the
+per-call intra-op thread count."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 from conftest import image_features, keypoint_obs, small_config
 
@@ -162,3 +164,41 @@ def test_weights_changed_in_place_in_eval_mode_are_used():
         module = den(x, tau, cond).detach()
     assert not torch.allclose(before, after)
     torch.testing.assert_close(after, module, rtol=1e-6, atol=1e-6)
+
+
+def test_inference_threads_apply_to_the_call_only_and_keep_results():
+    """``inference_threads=1`` runs the denoiser on one torch thread inside a 2-thread process, restores
+    the process's count after each call, even one that raises, and gives the same actions."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        torch.manual_seed(0)
+        one = RollingDiffusionPolicy(small_config(inference_threads=1)).eval()
+        every = RollingDiffusionPolicy(small_config()).eval()
+        every.load_state_dict(one.state_dict())
+        seen = []
+        one.denoiser.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
+        obs = keypoint_obs(batch_size=3)
+        with torch.inference_mode():
+            for _ in range(4):
+                torch.manual_seed(1)
+                a = one.select_action(obs)
+                torch.manual_seed(1)
+                b = every.select_action(obs)
+                torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+                assert torch.get_num_threads() == 2
+            assert one.predict_action_chunk(obs).shape[1] == one.config.n_action_steps
+            assert torch.get_num_threads() == 2
+            bad = {k: v.clone() for k, v in obs.items()}
+            bad["observation.state"][0, 0] = float("nan")
+            with pytest.raises(ValueError, match="Non-finite"):
+                one.select_action(bad)
+            assert torch.get_num_threads() == 2
+        assert seen and set(seen) == {1}
+    finally:
+        torch.set_num_threads(previous)
+
+
+def test_inference_threads_must_be_positive():
+    with pytest.raises(ValueError, match="inference_threads"):
+        small_config(inference_threads=0)

@@ -43,6 +43,10 @@ class RollingDiffusionConfig(PreTrainedConfig):
             expressed for the chosen prediction target).
         on_nonfinite_observation: ``"raise"`` refuses NaN/inf observations; ``"hold"`` repeats the last
             action it returned for the affected environments and leaves the window untouched.
+        inference_threads: torch intra-op threads for ``select_action`` / ``predict_action_chunk`` on the
+            CPU (the previous count is restored after each call); ``None`` keeps torch's setting. A
+            keypoints-sized policy's ops are too small to split, and at 1 thread its calls skip the
+            OpenMP hand-offs that make the tail of a multi-threaded process (benchmarks/latency.py).
     """
 
     # Inputs / output structure.
@@ -95,8 +99,9 @@ class RollingDiffusionConfig(PreTrainedConfig):
     loss_weighting: str = "none"
     do_mask_loss_for_padding: bool = True
 
-    # Inference safety.
+    # Inference safety and speed.
     on_nonfinite_observation: str = "raise"
+    inference_threads: int | None = None
 
     # Training presets.
     optimizer_lr: float = 1e-4
@@ -112,6 +117,11 @@ class RollingDiffusionConfig(PreTrainedConfig):
             "n_obs_steps", "horizon", "n_action_steps", "dim_model", "n_heads", "n_layers",
             "dim_feedforward", "diffusion_step_embed_dim", "num_train_timesteps",
         )
+        if self.inference_threads is not None and self.inference_threads < 1:
+            raise ValueError(
+                f"`inference_threads` must be >= 1 (or null to keep torch's thread count), got "
+                f"{self.inference_threads}."
+            )
         if self.num_inference_steps < 1:
             raise ValueError(
                 f"`num_inference_steps` (S, network evaluations per action) must be >= 1, got "

@@ -8,6 +8,9 @@ clean first action, and appends fresh noise at the far end.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 import torch.nn.functional as F  # noqa: N812
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -102,13 +105,14 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
         First call after ``reset()``: ``num_init_steps`` network evaluations. Every later call:
         ``num_inference_steps``. ``noise`` (``(B, W, A)``) optionally fixes the initial window.
         """
-        cond, bad = self._observe(batch)
-        old_window = self._window
-        action = self._advance(cond, noise)
-        if bad is not None:  # on_nonfinite_observation="hold": those environments keep their state
-            action = torch.where(bad[:, None], self._last_action, action)
-            if old_window is not None:
-                self._window = torch.where(bad[:, None, None], old_window, self._window)
+        with intra_op_threads(self.config.inference_threads):
+            cond, bad = self._observe(batch)
+            old_window = self._window
+            action = self._advance(cond, noise)
+            if bad is not None:  # on_nonfinite_observation="hold": those environments keep their state
+                action = torch.where(bad[:, None], self._last_action, action)
+                if old_window is not None:
+                    self._window = torch.where(bad[:, None, None], old_window, self._window)
         self._last_action = action
         return action
 
@@ -122,10 +126,11 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
         change. A remote client (LeRobot's async inference) executes them in order, then sends the next
         observation.
         """
-        cond, bad = self._observe(batch)
-        if bad is not None:
-            raise ValueError("predict_action_chunk cannot hold actions for non-finite observations.")
-        chunk = [self._advance(cond, noise if i == 0 else None) for i in range(self.config.n_action_steps)]
+        with intra_op_threads(self.config.inference_threads):
+            cond, bad = self._observe(batch)
+            if bad is not None:
+                raise ValueError("predict_action_chunk cannot hold actions for non-finite observations.")
+            chunk = [self._advance(cond, noise if i == 0 else None) for i in range(self.config.n_action_steps)]
         self._last_action = chunk[-1]
         return torch.stack(chunk, dim=1)
 
@@ -275,3 +280,18 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
                    if self.config.on_nonfinite_observation == "hold" else ".")
             )
         return bad
+
+
+@contextmanager
+def intra_op_threads(threads: int | None) -> Iterator[None]:
+    """Run the block with ``threads`` torch intra-op threads and restore the previous count after it;
+    ``None`` (or the current count) changes nothing."""
+    previous = torch.get_num_threads()
+    if threads is None or threads == previous:
+        yield
+        return
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
