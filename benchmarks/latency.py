@@ -24,7 +24,8 @@ Measured per policy: network evaluations (NFE) per action, counted by a forward 
 over the steady-state calls; mean compute per action; the first call after ``reset()`` (RDP's one-off
 init phase) separately; parameter counts; and the machine's own jitter: the p99 / p50 of a fixed
 workload sized to RDP's back-to-back median, timed the same way (paced too, under ``--rate``).
-Protocol: random weights (seeded), eval(), inference_mode, B = 1, ``--threads`` torch threads, on
+Protocol: each setting in a fresh process, random weights (seeded), eval(), inference_mode, B = 1,
+``--threads`` torch threads, on
 ``--device`` (cpu by default; on an accelerator every call is timed up to a synchronize, so its time
 is the whole compute); reset + warm-up calls, then reset again and time every call.
 Normalised random observations go straight into ``select_action`` (LeRobot's processors are skipped:
@@ -44,6 +45,8 @@ import json
 import math
 import os
 import platform
+import subprocess
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -377,6 +380,7 @@ def parse_args() -> argparse.Namespace:
                    help="torch device for every policy, e.g. cuda (each call is timed to a synchronize)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=Path("benchmarks/results"))
+    p.add_argument("--no-plot", action="store_true", help=argparse.SUPPRESS)  # set for each setting's process
     args = p.parse_args()
     if args.rate < 0:
         p.error(f"--rate must be >= 0 Hz (0: back to back), got {args.rate}")
@@ -391,10 +395,58 @@ def parse_args() -> argparse.Namespace:
     return args
 
 
+def child_argv(argv: list[str], setting: str) -> list[str]:
+    """This run's arguments with ``--settings`` narrowed to ``setting``, for a fresh process."""
+    out, skipping = [], False
+    for token in argv:
+        if token == "--settings" or token.startswith("--settings="):
+            skipping = token == "--settings"
+            continue
+        if skipping and not token.startswith("--"):
+            continue
+        skipping = False
+        out.append(token)
+    return [*out, "--settings", setting, "--no-plot"]
+
+
+def load_results(path: Path) -> tuple[list[Result], bool]:
+    payload = json.loads(path.read_text())
+    fields = Result.__dataclass_fields__
+    results = [Result(**{k: v for k, v in p.items() if k in fields}) for p in payload["policies"]]
+    return results, all(c["pass"] for c in payload["checks"])
+
+
 def main() -> None:
     args = parse_args()
-    torch.set_num_threads(args.threads)
     args.out_dir.mkdir(parents=True, exist_ok=True)
+    # Paced or other-thread-count runs never overwrite the default (back to back, 2 threads) results.
+    suffix = ((f"_{args.rate:g}hz" if args.rate else "") + (f"_{args.threads}thr" if args.threads != 2 else "")
+              + (f"_{torch.device(args.device).type}" if torch.device(args.device).type != "cpu" else ""))
+    all_results, all_ok = {}, True
+    if len(args.settings) > 1:
+        # Each setting in a fresh process, as a deployed policy runs: after the image setting's
+        # 250M-parameter DPs, the keypoints RDP calls ran 1.4x slower in the same process (p50 1.65-1.80
+        # against 1.21 ms alone, 2026-12-13).
+        for setting in args.settings:
+            subprocess.run([sys.executable, __file__, *child_argv(sys.argv[1:], setting)], check=True)
+            all_results[setting], ok = load_results(args.out_dir / f"latency_{setting}{suffix}.json")
+            all_ok &= ok
+    else:
+        all_results, all_ok = run_settings(args, suffix)
+        if args.no_plot:
+            return
+    # The plot covers this run's settings: a run of fewer settings names them, so it never replaces
+    # the plot of a full run.
+    tag = "" if set(args.settings) == set(SETTINGS) else "_" + "_".join(sorted(set(args.settings)))
+    png = args.out_dir / f"latency{tag}{suffix}.png"
+    plot(all_results, png, f"paced at {args.rate:g} Hz" if args.rate else "back to back")
+    print(f"\nwrote {args.out_dir}/latency_<setting>{suffix}.json and {png}; "
+          f"{'all targets PASS' if all_ok else 'some targets FAIL'}")
+
+
+def run_settings(args: argparse.Namespace, suffix: str) -> tuple[dict[str, list[Result]], bool]:
+    """Time every setting of ``args`` in this process; print each table and write its JSON."""
+    torch.set_num_threads(args.threads)
     info = machine_info(args.threads, args.device)
     print(" | ".join(f"{k}: {v}" for k, v in info.items()))
     if os.getloadavg()[0] > 0.5:
@@ -402,10 +454,7 @@ def main() -> None:
               "--threads equal to the free cores, OpenMP threads wait on each other and calls can run ~50x "
               "slower. Time on a quiet machine.")
     all_results, all_ok = {}, True
-    # Paced or other-thread-count runs never overwrite the default (back to back, 2 threads) results.
     period_ms = args.period * 1e3
-    suffix = ((f"_{args.rate:g}hz" if args.rate else "") + (f"_{args.threads}thr" if args.threads != 2 else "")
-              + (f"_{torch.device(args.device).type}" if torch.device(args.device).type != "cpu" else ""))
     for setting in args.settings:
         results, notes, jitter = run_setting(setting, args)
         all_results[setting] = results
@@ -421,13 +470,7 @@ def main() -> None:
                                 | ({"late_fraction": late_fraction(r, period_ms)} if period_ms else {})
                                 for r in results]}
         (args.out_dir / f"latency_{setting}{suffix}.json").write_text(json.dumps(payload, indent=1))
-    # The plot covers this run's settings: a run of fewer settings names them, so it never replaces
-    # the plot of a full run.
-    tag = "" if set(args.settings) == set(SETTINGS) else "_" + "_".join(sorted(set(args.settings)))
-    png = args.out_dir / f"latency{tag}{suffix}.png"
-    plot(all_results, png, f"paced at {args.rate:g} Hz" if args.rate else "back to back")
-    print(f"\nwrote {args.out_dir}/latency_<setting>{suffix}.json and {png}; "
-          f"{'all targets PASS' if all_ok else 'some targets FAIL'}")
+    return all_results, all_ok
 
 
 if __name__ == "__main__":
