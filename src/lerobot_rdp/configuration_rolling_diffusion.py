@@ -47,6 +47,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
             CPU (the previous count is restored after each call); ``None`` keeps torch's setting. A
             keypoints-sized policy's ops are too small to split, and at 1 thread its calls skip the
             OpenMP hand-offs that make the tail of a multi-threaded process (benchmarks/latency.py).
+            torch's count is process-wide, so torch work in other Python threads sees it during a call.
     """
 
     # Inputs / output structure.
