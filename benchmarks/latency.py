@@ -14,8 +14,8 @@ Settings: "image" (Push-T image: observation.image (3, 96, 96) + observation.sta
 Policies, all with the same observation encoder (ResNet18 from scratch, GroupNorm, 84x84 centre crop in
 eval, 32 spatial-softmax keypoints) and horizon 16 / n_action_steps 8 / n_obs_steps 2:
 RDP (S = 1 evaluation per action, K_init = 16, the denoiser and inference_threads of
-configs/pusht_<setting>.json), DP DDIM-10 and DP DDPM-100 at Push-T size (down_dims (512, 1024, 2048)), and DP DDIM-10 with down_dims
-shrunk until its U-Net has about as many parameters as RDP's denoiser ("matched"). The encoder's
+configs/pusht_<setting>.json), DP DDIM-10 and DP DDPM-100 at Push-T size (down_dims (512, 1024,
+2048)), and DP DDIM-10 with down_dims shrunk until its U-Net has about as many parameters as RDP's denoiser ("matched"). The encoder's
 convolutions run channels-last in every policy (RDP does so in eval mode; the benchmark converts DP's
 encoder the same way).
 
@@ -25,9 +25,9 @@ over the steady-state calls; mean compute per action; the first call after ``res
 init phase) separately; parameter counts; and the machine's own jitter: the p99 / p50 of a fixed
 workload sized to RDP's back-to-back median, timed the same way (paced too, under ``--rate``).
 Protocol: each setting in a fresh process, random weights (seeded), eval(), inference_mode, B = 1,
-``--threads`` torch threads, on
-``--device`` (cpu by default; on an accelerator every call is timed up to a synchronize, so its time
-is the whole compute); reset + warm-up calls, then reset again and time every call.
+``--threads`` torch threads, on ``--device`` (cpu by default; on an accelerator every call is timed up
+to a synchronize, so its time is the whole compute); reset + warm-up calls, then reset again and time
+every call.
 Normalised random observations go straight into ``select_action`` (LeRobot's processors are skipped:
 they cost the same for every policy). By default the calls run back to back; ``--rate HZ`` paces them
 like a control loop (sleep until the next tick, as ``lerobot-rollout`` does at ``--fps``), which lets the
@@ -48,6 +48,7 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -123,7 +124,8 @@ def make_rdp(features: dict[str, PolicyFeature], arch: dict[str, int],
 
 
 def make_dp(features: dict[str, PolicyFeature], scheduler: str, steps: int,
-            down_dims: tuple[int, ...] = (512, 1024, 2048), device: str = "cpu") -> tuple[nn.Module, nn.Module]:
+            down_dims: tuple[int, ...] = (512, 1024, 2048),
+            device: str = "cpu") -> tuple[nn.Module, nn.Module]:
     cfg = DiffusionConfig(input_features=features, output_features=OUTPUT, device=device,
                           horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
                           drop_n_last_frames=HORIZON - N_ACTION_STEPS - N_OBS_STEPS + 1,
@@ -157,10 +159,12 @@ def random_observation(features: dict[str, PolicyFeature], device: str = "cpu") 
             for k, ft in features.items()}
 
 
-def synchronize(device: str) -> None:
-    """Wait for the device's queued work, so a call's time is its whole compute (no-op on the CPU)."""
+def synchronizer(device: str) -> Callable[[], None]:
+    """What waits for the device's queued work, so a call's time is its whole compute; resolved once, out
+    of the timed window (nothing to wait for on the CPU)."""
     if torch.device(device).type == "cuda":
-        torch.cuda.synchronize(device)
+        return lambda: torch.cuda.synchronize(device)
+    return lambda: None
 
 
 def sleep_out_tick(elapsed: float, period: float) -> None:
@@ -174,14 +178,15 @@ def timed_calls(policy: nn.Module, counter: list[int], features: dict[str, Polic
     """``n`` select_action calls; per-call wall time (ms) and network evaluations. ``period`` > 0: one
     call per tick, sleeping out the rest of it (an overrun starts the next tick at once)."""
     times, nfes = [], []
+    synchronize = synchronizer(device)
     for _ in range(n):
         tick = time.perf_counter()  # the tick holds the observation's making too, as a robot's would
         obs = random_observation(features, device)
-        synchronize(device)
+        synchronize()
         before = counter[0]
         start = time.perf_counter()
         policy.select_action(obs)
-        synchronize(device)  # an accelerator's action is ready only now
+        synchronize()  # an accelerator's action is ready only now
         end = time.perf_counter()
         times.append((end - start) * 1e3)
         nfes.append(counter[0] - before)
@@ -274,13 +279,14 @@ def machine_jitter(median_ms: float, n: int, period: float = 0.0, device: str = 
     policies (``n`` calls, same pacing). The same work every call: its tail is the machine's, not a
     policy's, and says how far below a p99 target a policy's median has to sit on this machine."""
     a = torch.randn(256, 256, device=device)
+    synchronize = synchronizer(device)
 
     def work(k: int) -> float:
-        synchronize(device)
+        synchronize()
         start = time.perf_counter()
         for _ in range(k):
             torch.mm(a, a)
-        synchronize(device)
+        synchronize()
         return (time.perf_counter() - start) * 1e3
 
     per_matmul = float(np.median([work(20) for _ in range(15)])) / 20
@@ -389,9 +395,11 @@ def parse_args() -> argparse.Namespace:
         device = torch.device(args.device)
     except RuntimeError as err:
         p.error(f"--device: {err}")
-    if device.type == "cuda" and (not torch.cuda.is_available() or (device.index or 0) >= torch.cuda.device_count()):
+    if device.type == "cuda" and (not torch.cuda.is_available()
+                                  or (device.index or 0) >= torch.cuda.device_count()):
         p.error(f"--device {args.device}: torch sees no such CUDA device on this machine "
                 f"({torch.cuda.device_count()} found)")
+    args.device_type = device.type
     return args
 
 
@@ -421,7 +429,7 @@ def main() -> None:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     # Paced or other-thread-count runs never overwrite the default (back to back, 2 threads) results.
     suffix = ((f"_{args.rate:g}hz" if args.rate else "") + (f"_{args.threads}thr" if args.threads != 2 else "")
-              + (f"_{torch.device(args.device).type}" if torch.device(args.device).type != "cpu" else ""))
+              + (f"_{args.device_type}" if args.device_type != "cpu" else ""))
     all_results, all_ok = {}, True
     if len(args.settings) > 1:
         # Each setting in a fresh process, as a deployed policy runs: after the image setting's

@@ -12,8 +12,8 @@ between runs), with the same weights on both sides:
    ``set_timesteps``), then with those changes undone one at a time: the step unfolded into x0, eps
    and the DDIM update from precomputed alpha / sigma (session 4's ~12 ops instead of 5); plus the
    modules' own ``(out, in)`` weights; then the scales computed from the times at each step (as
-   session 3 did); plus the ``nn.TransformerEncoder`` modules, which check ~20 conditions in Python before
-   calling that op.
+   session 3 did); plus the ``nn.TransformerEncoder`` modules, which check ~20 conditions in Python
+   before calling that op.
 3. Keypoints ``select_action`` under the torch profiler: CPU time per call and the share spent inside
    the transformer layers, for the shipped 4-layer denoiser and a 2-layer one.
 

@@ -123,7 +123,6 @@ def test_fused_layers_give_the_module_path_and_training_keeps_it():
     assert all(p.grad is not None for p in den.encoder.parameters())
 
 
-
 def test_eval_layout_keeps_values_and_saves_ordinary_tensors(tmp_path):
     """eval() stores the layers' linear weights (in, out)-contiguous, train() restores the layout; the
     values, the saved checkpoint and the loaded policy's actions do not change."""

@@ -130,7 +130,8 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
             cond, bad = self._observe(batch)
             if bad is not None:
                 raise ValueError("predict_action_chunk cannot hold actions for non-finite observations.")
-            chunk = [self._advance(cond, noise if i == 0 else None) for i in range(self.config.n_action_steps)]
+            chunk = [self._advance(cond, noise if i == 0 else None)
+                     for i in range(self.config.n_action_steps)]
         self._last_action = chunk[-1]
         return torch.stack(chunk, dim=1)
 
