@@ -79,12 +79,12 @@ POLICIES = ["RDP", "DP-DDIM10", "DP-DDPM100", "DP-DDIM10-small"]
 OUTPUT = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
 # RDP's denoiser and inference threads as shipped for each setting (configs/pusht_<setting>.json); the
 # rest is the default.
-SHIPPED_FIELDS = ("dim_model", "n_heads", "n_layers", "dim_feedforward", "diffusion_step_embed_dim",
-                  "inference_threads")
+SHIPPED_FIELDS = ("dim_model", "n_heads", "n_layers", "dim_feedforward", "feedforward_activation",
+                  "diffusion_step_embed_dim", "inference_threads")
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
-def shipped_fields(setting: str) -> dict[str, int]:
+def shipped_fields(setting: str) -> dict[str, int | str]:
     path = CONFIGS / f"pusht_{setting}.json"
     policy = json.loads(path.read_text())["policy"] if path.exists() else {}
     return {k: policy[k] for k in SHIPPED_FIELDS if k in policy}
@@ -113,7 +113,7 @@ def n_params(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def make_rdp(features: dict[str, PolicyFeature], arch: dict[str, int],
+def make_rdp(features: dict[str, PolicyFeature], arch: dict[str, int | str],
              device: str = "cpu") -> tuple[nn.Module, nn.Module]:
     cfg = RollingDiffusionConfig(input_features=features, output_features=OUTPUT, device=device,
                                  horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,

@@ -98,10 +98,12 @@ def test_time_embedding_cache_follows_new_weights():
     torch.testing.assert_close(rollout(policy), rollout(other), rtol=1e-6, atol=1e-6)
 
 
-def test_fused_layers_give_the_module_path_and_training_keeps_it():
+@pytest.mark.parametrize("activation", ["gelu", "relu"])
+def test_fused_layers_give_the_module_path_and_training_keeps_it(activation):
     torch.manual_seed(0)
-    policy = RollingDiffusionPolicy(small_config(dropout=0.1)).eval()
+    policy = RollingDiffusionPolicy(small_config(dropout=0.1, feedforward_activation=activation)).eval()
     den = policy.denoiser
+    assert all(layer.activation_relu_or_gelu == (1 if activation == "relu" else 2) for layer in den.encoder.layers)
     x, tau = torch.randn(3, 8, 2), torch.rand(3, 8)
     cond = torch.randn(3, policy.config.n_obs_steps, policy.obs_encoder.feature_dim)
     calls = []
@@ -201,3 +203,8 @@ def test_inference_threads_apply_to_the_call_only_and_keep_results():
 def test_inference_threads_must_be_positive():
     with pytest.raises(ValueError, match="inference_threads"):
         small_config(inference_threads=0)
+
+
+def test_feedforward_activation_is_checked():
+    with pytest.raises(ValueError, match="feedforward_activation"):
+        small_config(feedforward_activation="swish")

@@ -27,6 +27,7 @@ class RollingTransformerDenoiser(nn.Module):
         n_layers: int = 4,
         dim_feedforward: int = 512,
         dropout: float = 0.0,
+        activation: str = "gelu",
         time_embed_dim: int = 128,
         time_scale: float = 1000.0,
     ) -> None:
@@ -42,7 +43,8 @@ class RollingTransformerDenoiser(nn.Module):
         )
         self.pos_embed = nn.Parameter(torch.randn(1, n_obs_steps + horizon, dim_model) * 0.02)
         layer = nn.TransformerEncoderLayer(
-            dim_model, n_heads, dim_feedforward, dropout, activation="gelu", batch_first=True, norm_first=True
+            dim_model, n_heads, dim_feedforward, dropout, activation=activation, batch_first=True,
+            norm_first=True,
         )
         self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
         self.norm_out = nn.LayerNorm(dim_model)

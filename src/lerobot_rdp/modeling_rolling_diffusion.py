@@ -49,6 +49,7 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
             n_layers=config.n_layers,
             dim_feedforward=config.dim_feedforward,
             dropout=config.dropout,
+            activation=config.feedforward_activation,
             time_embed_dim=config.diffusion_step_embed_dim,
         )
         self.scheduler = RollingDiffusionScheduler(
