@@ -7,9 +7,10 @@ between runs), with the same weights on both sides:
 
 1. Image encoder, channels-last (``channels_last_inference=true``, the default) against the default
    layout: p50 / p99 ms of ``obs_encoder`` at batch 1.
-2. Keypoints ``select_action`` as shipped (each transformer layer's fused op called directly, on
-   weights stored ``(in, out)``-contiguous; scheduler scales precomputed and folded in
-   ``set_timesteps``), then with those changes undone one at a time: the step unfolded into x0, eps
+2. Keypoints ``select_action`` as shipped (ReLU feed-forward layers, as configs/pusht_keypoints.json
+   sets; each transformer layer's fused op called directly, on weights stored ``(in, out)``-contiguous;
+   scheduler scales precomputed and folded in ``set_timesteps``), then with those changes undone one
+   at a time: GELU instead of ReLU (session 5's activation); the step unfolded into x0, eps
    and the DDIM update from precomputed alpha / sigma (session 4's ~12 ops instead of 5); plus the
    modules' own ``(out, in)`` weights; then the scales computed from the times at each step (as
    session 3 did); plus the ``nn.TransformerEncoder`` modules, which check ~20 conditions in Python
@@ -17,7 +18,9 @@ between runs), with the same weights on both sides:
 3. Keypoints ``select_action`` under the torch profiler: CPU time per call and the share spent inside
    the transformer layers, for the shipped 4-layer denoiser and a 2-layer one.
 
-Random weights, normalised random observations, ``inference_mode``, the settings of latency.py.
+Random weights, normalised random observations, ``inference_mode``, the settings of latency.py; the
+denoiser of the shipped config, each call on ``--threads`` threads (its ``inference_threads`` is not
+applied).
 """
 
 from __future__ import annotations
@@ -28,18 +31,23 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
-from latency import ENCODER, HORIZON, N_ACTION_STEPS, N_OBS_STEPS, OUTPUT, SETTINGS, random_observation
+from latency import (ENCODER, HORIZON, N_ACTION_STEPS, N_OBS_STEPS, OUTPUT, SETTINGS, random_observation,
+                     shipped_fields)
 
 from lerobot_rdp import RollingDiffusionConfig, RollingDiffusionPolicy, RollingDiffusionScheduler
 from lerobot_rdp.rolling_scheduler import RollingStepOutput
 
 
 def make(setting: str, **overrides) -> RollingDiffusionPolicy:
+    """RDP with the denoiser of configs/pusht_<setting>.json. Its ``inference_threads`` is left out, so
+    ``--threads`` sets the thread count every call runs on."""
     torch.manual_seed(0)
+    arch = {k: v for k, v in shipped_fields(setting).items() if k != "inference_threads"}
     cfg = RollingDiffusionConfig(input_features=SETTINGS[setting], output_features=OUTPUT, device="cpu",
                                  horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
-                                 **ENCODER, **overrides)
+                                 **ENCODER, **{**arch, **overrides})
     return RollingDiffusionPolicy(cfg).eval()
 
 
@@ -87,18 +95,22 @@ def encoder_ab(calls: int) -> dict[str, np.ndarray]:
 
 
 def layers_ab(calls: int) -> dict[str, np.ndarray]:
-    """The shipped path against what it replaced, one change at a time, on the same weights: the
-    unfolded step, the weights' layout, the scheduler step fed the times instead of precomputed scales
-    (both through the ``step_with`` seam), and the ``nn.TransformerEncoder`` modules instead of the fused
-    op (``inference_layers``)."""
-    variants = {"shipped": (), "session 4: step unfolded": ("unfold",),
-                "+ (out, in) weights": ("unfold", "layout"),
-                "+ scales computed per step": ("layout", "scales"),
-                "nn.TransformerEncoder": ("layout", "scales", "modules")}
+    """The shipped path against what it replaced, one change at a time, on the same weights: GELU in
+    the feed-forward layers instead of ReLU (the layers' activation swapped; a trained policy would need
+    retraining), the unfolded step, the weights' layout, the scheduler step fed the times instead of
+    precomputed scales (both through the ``step_with`` seam), and the ``nn.TransformerEncoder`` modules
+    instead of the fused op (``inference_layers``)."""
+    variants = {"shipped": (), "session 5: gelu": ("gelu",), "session 4: step unfolded": ("gelu", "unfold"),
+                "+ (out, in) weights": ("gelu", "unfold", "layout"),
+                "+ scales computed per step": ("gelu", "layout", "scales"),
+                "nn.TransformerEncoder": ("gelu", "layout", "scales", "modules")}
     policies = {}
     for name, undo in variants.items():
         policy = policies[name] = make("keypoints")
         den, sched = policy.denoiser, policy.scheduler
+        if "gelu" in undo:
+            for layer in den.encoder.layers:  # what nn.TransformerEncoderLayer(activation="gelu") sets
+                layer.activation, layer.activation_relu_or_gelu = F.gelu, 2
         if "unfold" in undo:
             sched.step_with = unfolded_step(sched)
         if "layout" in undo:

@@ -76,8 +76,8 @@ def _train_args(data: Path, out: Path) -> list[str]:
         "--save_freq=2", "--num_workers=0", "--policy.device=cpu", "--wandb.enable=false",
         "--policy.push_to_hub=true", f"--policy.repo_id={REPO_ID}",
         "--policy.dim_model=32", "--policy.n_heads=2", "--policy.n_layers=1",
-        "--policy.dim_feedforward=64", "--policy.diffusion_step_embed_dim=32",
-        "--policy.horizon=8", "--policy.n_action_steps=4",
+        "--policy.dim_feedforward=64", "--policy.feedforward_activation=relu",
+        "--policy.diffusion_step_embed_dim=32", "--policy.horizon=8", "--policy.n_action_steps=4",
         f"--policy.num_inference_steps={S}", f"--policy.num_init_steps={K_INIT}",
     ]
 
@@ -137,6 +137,7 @@ def test_pushed_repo_loads_and_acts(pushed_run):
     policy = RollingDiffusionPolicy.from_pretrained(pushed_run.repo)
     assert policy.config.repo_id == REPO_ID
     assert (policy.config.num_inference_steps, policy.config.num_init_steps) == (S, K_INIT)
+    assert [layer.activation_relu_or_gelu for layer in policy.denoiser.encoder.layers] == [1]  # relu
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(pushed_run.repo))
     obs = {"observation.state": torch.tensor([[200.0, 300.0]]),
            "observation.environment_state": torch.full((1, 16), 256.0)}
@@ -168,6 +169,7 @@ def test_pushed_model_card(pushed_run):
     assert "| Window / horizon W | 8 |" in text and "| Prediction type | `sample` |" in text
     assert "| Noise schedule | `cosine` |" in text and "| Init-sample fraction in training `p_init` | 0.1 |" in text
     assert "| Training steps | 2 |" in text and "| Episodes:" not in text
+    assert "| Denoiser | transformer, dim 32, 1 layers, 2 heads, relu |" in text
     policy_params = sum(p.numel() for p in _load(pushed_run.repo).parameters())
     assert f"| Parameters | {policy_params:,} |" in text
 

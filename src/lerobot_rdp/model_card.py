@@ -108,7 +108,7 @@ lerobot-train \\
 | Noise schedule | `{{ rdp.noise_schedule }}` |
 | Observation steps | {{ rdp.n_obs_steps }} |
 | Actions per `predict_action_chunk` | {{ rdp.n_action_steps }} |
-| Denoiser | transformer, dim {{ rdp.dim_model }}, {{ rdp.n_layers }} layers, {{ rdp.n_heads }} heads |
+| Denoiser | transformer, dim {{ rdp.dim_model }}, {{ rdp.n_layers }} layers, {{ rdp.n_heads }} heads, {{ rdp.feedforward_activation }} |
 {% if rdp.image %}| Vision backbone | {{ rdp.vision_backbone }}{% if rdp.use_group_norm %} (GroupNorm){% endif %} |
 {% endif %}{% if rdp.num_parameters %}| Parameters | {{ "{:,}".format(rdp.num_parameters) }} |
 {% endif %}
@@ -165,7 +165,7 @@ def rdp_context(policy: RollingDiffusionPolicy) -> dict[str, Any]:
     cfg = policy.config
     names = ("horizon", "num_inference_steps", "num_init_steps", "p_init", "prediction_type",
              "noise_schedule", "n_obs_steps", "n_action_steps", "dim_model", "n_layers", "n_heads",
-             "vision_backbone", "use_group_norm")
+             "feedforward_activation", "vision_backbone", "use_group_norm")
     ctx = {name: getattr(cfg, name) for name in names}
     ctx["image"] = bool(cfg.image_features)
     ctx["env_state"] = cfg.env_state_feature is not None
