@@ -221,7 +221,7 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     rdp, rdp_den = make_rdp(feats, shipped_fields(setting), dev)
     dims = matched_down_dims(feats, n_params(rdp_den))
     rdp_desc = (f"S={rdp.config.num_inference_steps}, K_init={rdp.config.num_init_steps}, "
-                f"{rdp.config.n_layers}x{rdp.config.dim_model} transformer"
+                f"{rdp.config.n_layers}x{rdp.config.dim_model} {rdp.config.feedforward_activation} transformer"
                 + (f", inference_threads={rdp.config.inference_threads}" if rdp.config.inference_threads else ""))
     small_desc = f"down_dims ({','.join(map(str, dims))})"
     specs = [  # name, description, builder, warm-up calls, steady calls

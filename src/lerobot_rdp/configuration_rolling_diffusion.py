@@ -86,8 +86,9 @@ class RollingDiffusionConfig(PreTrainedConfig):
     n_heads: int = 4
     n_layers: int = 4
     dim_feedforward: int = 512
-    # "relu" runs the keypoints call ~9% faster on CPU than "gelu" (GELU's erf is the dearest elementwise
-    # op in a layer). The default stays "gelu" so checkpoints saved before this field load unchanged.
+    # "relu" takes 9-14% off a keypoints call on CPU (GELU's erf is the dearest elementwise op of a layer)
+    # and trained as well on Push-T (docs/usage.md). A change of architecture: it needs retraining. The
+    # default stays "gelu", so checkpoints saved before this field existed load as they were trained.
     feedforward_activation: str = "gelu"
     dropout: float = 0.0
     diffusion_step_embed_dim: int = 128
