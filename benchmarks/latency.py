@@ -220,9 +220,10 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     dev = args.device
     rdp, rdp_den = make_rdp(feats, shipped_fields(setting), dev)
     dims = matched_down_dims(feats, n_params(rdp_den))
-    rdp_desc = (f"S={rdp.config.num_inference_steps}, K_init={rdp.config.num_init_steps}, "
-                f"{rdp.config.n_layers}x{rdp.config.dim_model} {rdp.config.feedforward_activation} transformer"
-                + (f", inference_threads={rdp.config.inference_threads}" if rdp.config.inference_threads else ""))
+    c = rdp.config
+    rdp_desc = (f"S={c.num_inference_steps}, K_init={c.num_init_steps}, "
+                f"{c.n_layers}x{c.dim_model} {c.feedforward_activation} transformer"
+                + (f", inference_threads={c.inference_threads}" if c.inference_threads else ""))
     small_desc = f"down_dims ({','.join(map(str, dims))})"
     specs = [  # name, description, builder, warm-up calls, steady calls
         ("RDP", rdp_desc, lambda: (rdp, rdp_den), args.warmup, steady),

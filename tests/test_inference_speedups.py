@@ -103,7 +103,8 @@ def test_fused_layers_give_the_module_path_and_training_keeps_it(activation):
     torch.manual_seed(0)
     policy = RollingDiffusionPolicy(small_config(dropout=0.1, feedforward_activation=activation)).eval()
     den = policy.denoiser
-    assert all(layer.activation_relu_or_gelu == (1 if activation == "relu" else 2) for layer in den.encoder.layers)
+    code = 1 if activation == "relu" else 2  # what the fused op is told: use_gelu = (code == 2)
+    assert all(layer.activation_relu_or_gelu == code for layer in den.encoder.layers)
     x, tau = torch.randn(3, 8, 2), torch.rand(3, 8)
     cond = torch.randn(3, policy.config.n_obs_steps, policy.obs_encoder.feature_dim)
     calls = []
