@@ -255,8 +255,8 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
         "the ResNet's convolutions run channels-last in every policy (RDP's eval-mode default, applied to "
         "DP's encoder by this benchmark).",
     ]
-    if rdp.config.inference_threads and rdp.config.inference_threads != args.threads:
-        notes.append(f"RDP's shipped config sets inference_threads={rdp.config.inference_threads}: its calls use "
+    if c.inference_threads and c.inference_threads != args.threads:
+        notes.append(f"RDP's shipped config sets inference_threads={c.inference_threads}: its calls use "
                      f"that many of the process's {args.threads} torch threads; DP's use all {args.threads}.")
     if "DP-DDIM10-small" in names:
         notes.append(f"DP-DDIM10-small: down_dims {dims} = closest U-Net size to RDP's denoiser (multiples of "

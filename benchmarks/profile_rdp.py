@@ -31,7 +31,6 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 from latency import (ENCODER, HORIZON, N_ACTION_STEPS, N_OBS_STEPS, OUTPUT, SETTINGS, random_observation,
                      shipped_fields)
@@ -95,9 +94,9 @@ def encoder_ab(calls: int) -> dict[str, np.ndarray]:
 
 
 def layers_ab(calls: int) -> dict[str, np.ndarray]:
-    """The shipped path against what it replaced, one change at a time, on the same weights: GELU in
-    the feed-forward layers instead of ReLU (the layers' activation swapped; a trained policy would need
-    retraining), the unfolded step, the weights' layout, the scheduler step fed the times instead of
+    """The shipped path against what it replaced, one change at a time, on the same weights (``make``
+    seeds them, and the activation changes no parameter): GELU in the feed-forward layers instead of
+    ReLU (a trained policy would need retraining), the unfolded step, the weights' layout, the scheduler step fed the times instead of
     precomputed scales (both through the ``step_with`` seam), and the ``nn.TransformerEncoder`` modules
     instead of the fused op (``inference_layers``)."""
     variants = {"shipped": (), "session 5: gelu": ("gelu",), "session 4: step unfolded": ("gelu", "unfold"),
@@ -106,11 +105,9 @@ def layers_ab(calls: int) -> dict[str, np.ndarray]:
                 "nn.TransformerEncoder": ("gelu", "layout", "scales", "modules")}
     policies = {}
     for name, undo in variants.items():
-        policy = policies[name] = make("keypoints")
+        older = {"feedforward_activation": "gelu"} if "gelu" in undo else {}  # else the shipped config's
+        policy = policies[name] = make("keypoints", **older)
         den, sched = policy.denoiser, policy.scheduler
-        if "gelu" in undo:
-            for layer in den.encoder.layers:  # what nn.TransformerEncoderLayer(activation="gelu") sets
-                layer.activation, layer.activation_relu_or_gelu = F.gelu, 2
         if "unfold" in undo:
             sched.step_with = unfolded_step(sched)
         if "layout" in undo:
