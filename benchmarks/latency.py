@@ -20,7 +20,7 @@ convolutions run channels-last in every policy (RDP does so in eval mode; the be
 encoder the same way).
 
 Measured per policy: network evaluations (NFE) per action, counted by a forward hook on the denoiser
-(RDP: ``policy.denoiser``; DP: ``policy.diffusion.unet``); ``select_action`` latency p50 / p99 / max
+(RDP: ``policy.model.denoiser``; DP: ``policy.diffusion.unet``); ``select_action`` latency p50 / p99 / max
 over the steady-state calls; mean compute per action; the first call after ``reset()`` (RDP's one-off
 init phase) separately; parameter counts; and the machine's own jitter: the p99 / p50 of a fixed
 workload sized to RDP's back-to-back median, timed the same way (paced too, under ``--rate``).
@@ -120,7 +120,7 @@ def make_rdp(features: dict[str, PolicyFeature], arch: dict[str, int | str],
                                  **ENCODER, **arch)
     policy = RollingDiffusionPolicy(cfg).to(device)
     policy.set_inference_steps(1)  # S = 1 (already the default); K_init stays at the config's 16
-    return policy, policy.denoiser
+    return policy, policy.model.denoiser
 
 
 def make_dp(features: dict[str, PolicyFeature], scheduler: str, steps: int,

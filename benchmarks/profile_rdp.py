@@ -90,7 +90,7 @@ def cycling(fn: Callable[[dict], object], setting: str) -> Callable[[], object]:
 def encoder_ab(calls: int) -> dict[str, np.ndarray]:
     policies = {"channels-last": make("image"), "default layout": make("image", channels_last_inference=False)}
     policies["default layout"].load_state_dict(policies["channels-last"].state_dict())
-    return interleaved({name: cycling(p.obs_encoder, "image") for name, p in policies.items()}, calls)
+    return interleaved({name: cycling(p.model.obs_encoder, "image") for name, p in policies.items()}, calls)
 
 
 def layers_ab(calls: int) -> dict[str, np.ndarray]:
@@ -107,7 +107,7 @@ def layers_ab(calls: int) -> dict[str, np.ndarray]:
     for name, undo in variants.items():
         older = {"feedforward_activation": "gelu"} if "gelu" in undo else {}  # else the shipped config's
         policy = policies[name] = make("keypoints", **older)
-        den, sched = policy.denoiser, policy.scheduler
+        den, sched = policy.model.denoiser, policy.model.scheduler
         if "unfold" in undo:
             sched.step_with = unfolded_step(sched)
         if "layout" in undo:
@@ -140,13 +140,13 @@ def unfolded_step(sched: RollingDiffusionScheduler) -> Callable:
 def layer_share(n_layers: int, calls: int) -> tuple[float, float]:
     """(CPU ms per select_action call, fraction inside the transformer layers), under the profiler."""
     policy = make("keypoints", n_layers=n_layers)
-    layers = policy.denoiser.inference_layers
+    layers = policy.model.denoiser.inference_layers
 
     def recorded(x: Tensor) -> Tensor:
         with torch.profiler.record_function("rdp.layers"):
             return layers(x)
 
-    policy.denoiser.inference_layers = recorded
+    policy.model.denoiser.inference_layers = recorded
     obs = random_observation(SETTINGS["keypoints"])
     with torch.inference_mode():
         for _ in range(20):

@@ -37,7 +37,7 @@ def main() -> None:
     env = make_pusht_env(loaded.policy, max_episode_steps=None)
     obs, _ = env.reset(seed=args.seed)
     loaded.policy.reset()
-    tau = loaded.policy.scheduler.rolling_schedule[-1].cpu().numpy()
+    tau = loaded.policy.model.scheduler.rolling_schedule[-1].cpu().numpy()
     snapshots = {}
     for step in range(max(args.steps) + 1):
         action = policy_step(loaded, obs)

@@ -25,6 +25,8 @@ import huggingface_hub
 import pytest
 import torch
 
+from lerobot_rdp.modeling_rolling_diffusion import TRAINING_WEIGHTS_NAME
+
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
 REPO_ID = "someone/rdp_hub_test"
 # Distinctive S and K_init so that the card test can find them.
@@ -122,9 +124,13 @@ def test_lerobot_train_push_uploads(pushed_run):
         ("Upload DataProcessorPipeline",
          ["policy_postprocessor.json", "policy_postprocessor_step_0_unnormalizer_processor.safetensors"]),
     ]
-    # The repo holds exactly the files of the final local checkpoint, less training_state.
+    # The repo holds exactly the files of the final local checkpoint, less training_state and the raw
+    # weights kept for --resume: the Hub gets the EMA weights only, the same model.safetensors.
     local = {p.name for p in pushed_run.checkpoint.iterdir()}
-    assert {p.name for p in pushed_run.repo.iterdir()} == local | {"README.md"}
+    assert TRAINING_WEIGHTS_NAME in local
+    assert {p.name for p in pushed_run.repo.iterdir()} == (local - {TRAINING_WEIGHTS_NAME}) | {"README.md"}
+    assert (pushed_run.repo / "model.safetensors").read_bytes() == \
+        (pushed_run.checkpoint / "model.safetensors").read_bytes()
 
 
 @pytest.mark.slow
@@ -137,7 +143,7 @@ def test_pushed_repo_loads_and_acts(pushed_run):
     policy = RollingDiffusionPolicy.from_pretrained(pushed_run.repo)
     assert policy.config.repo_id == REPO_ID
     assert (policy.config.num_inference_steps, policy.config.num_init_steps) == (S, K_INIT)
-    assert [layer.activation_relu_or_gelu for layer in policy.denoiser.encoder.layers] == [1]  # relu
+    assert [layer.activation_relu_or_gelu for layer in policy.model.denoiser.encoder.layers] == [1]  # relu
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(pushed_run.repo))
     obs = {"observation.state": torch.tensor([[200.0, 300.0]]),
            "observation.environment_state": torch.full((1, 16), 256.0)}

@@ -12,7 +12,7 @@ from lerobot_rdp import RollingDiffusionPolicy
 
 
 def conv_weights(policy: RollingDiffusionPolicy) -> list[torch.Tensor]:
-    return [p for p in policy.obs_encoder.parameters() if p.ndim == 4]
+    return [p for p in policy.model.obs_encoder.parameters() if p.ndim == 4]
 
 
 def image_obs(batch_size: int = 2) -> dict[str, torch.Tensor]:
@@ -40,7 +40,7 @@ def test_convolutions_are_channels_last_only_in_eval_mode(tmp_path):
     plain.eval()
     assert all(w.is_contiguous() for w in conv_weights(plain))
     with torch.inference_mode():
-        torch.testing.assert_close(policy.obs_encoder(image_obs()), plain.obs_encoder(image_obs()),
+        torch.testing.assert_close(policy.model.obs_encoder(image_obs()), plain.model.obs_encoder(image_obs()),
                                    rtol=1e-5, atol=1e-5)
 
     # Saved in eval mode, the file holds ordinary contiguous tensors and loads back into eval mode.
@@ -71,8 +71,8 @@ def test_cached_time_embedding_gives_the_uncached_actions(monkeypatch):
     torch.manual_seed(0)
     policy = RollingDiffusionPolicy(small_config()).eval()
     cached = rollout(policy)
-    assert policy._time_emb_cache, "the rolling rows should be cached after a few calls"
-    monkeypatch.setattr(policy, "_time_embedding", lambda *_: None)
+    assert policy.model._time_emb_cache, "the rolling rows should be cached after a few calls"
+    monkeypatch.setattr(policy.model, "_time_embedding", lambda *_: None)
     torch.testing.assert_close(cached, rollout(policy), rtol=1e-6, atol=1e-6)
 
 
@@ -94,7 +94,7 @@ def test_time_embedding_cache_follows_new_weights():
     opt.step()
     policy.eval()
     other.load_state_dict(policy.state_dict())
-    other._time_emb_cache.clear()
+    other.model._time_emb_cache.clear()
     torch.testing.assert_close(rollout(policy), rollout(other), rtol=1e-6, atol=1e-6)
 
 
@@ -102,11 +102,11 @@ def test_time_embedding_cache_follows_new_weights():
 def test_fused_layers_give_the_module_path_and_training_keeps_it(activation):
     torch.manual_seed(0)
     policy = RollingDiffusionPolicy(small_config(dropout=0.1, feedforward_activation=activation)).eval()
-    den = policy.denoiser
+    den = policy.model.denoiser
     code = 1 if activation == "relu" else 2  # what the fused op is told: use_gelu = (code == 2)
     assert all(layer.activation_relu_or_gelu == code for layer in den.encoder.layers)
     x, tau = torch.randn(3, 8, 2), torch.rand(3, 8)
-    cond = torch.randn(3, policy.config.n_obs_steps, policy.obs_encoder.feature_dim)
+    cond = torch.randn(3, policy.config.n_obs_steps, policy.model.obs_encoder.feature_dim)
     calls = []
     hooks = [layer.register_forward_hook(lambda *_: calls.append(1)) for layer in den.encoder.layers]
     with torch.inference_mode():
@@ -131,7 +131,7 @@ def test_eval_layout_keeps_values_and_saves_ordinary_tensors(tmp_path):
     values, the saved checkpoint and the loaded policy's actions do not change."""
     torch.manual_seed(0)
     policy = RollingDiffusionPolicy(small_config())
-    weights = policy.denoiser.layer_linear_weights()
+    weights = policy.model.denoiser.layer_linear_weights()
     before = [w.detach().clone() for w in weights]
     assert all(w.is_contiguous() for w in weights)
     policy.eval()
@@ -139,7 +139,7 @@ def test_eval_layout_keeps_values_and_saves_ordinary_tensors(tmp_path):
     assert all(torch.equal(w, b) for w, b in zip(weights, before, strict=True))
     policy.save_pretrained(tmp_path)
     loaded = RollingDiffusionPolicy.from_pretrained(tmp_path).eval()
-    assert all(not w.is_contiguous() for w in loaded.denoiser.layer_linear_weights())
+    assert all(not w.is_contiguous() for w in loaded.model.denoiser.layer_linear_weights())
     obs = keypoint_obs(2)
     with torch.inference_mode():
         policy.reset()
@@ -154,7 +154,7 @@ def test_eval_layout_keeps_values_and_saves_ordinary_tensors(tmp_path):
 def test_weights_changed_in_place_in_eval_mode_are_used():
     """An EMA update or a hand edit changes weights in place without train(): inference must use them."""
     torch.manual_seed(0)
-    den = RollingDiffusionPolicy(small_config()).eval().denoiser
+    den = RollingDiffusionPolicy(small_config()).eval().model.denoiser
     x, tau, cond = torch.randn(2, 8, 2), torch.rand(2, 8), torch.randn(2, 2, den.cond_in.in_features)
     with torch.inference_mode():
         before = den(x, tau, cond)
@@ -179,7 +179,7 @@ def test_inference_threads_apply_to_the_call_only_and_keep_results():
         every = RollingDiffusionPolicy(small_config()).eval()
         every.load_state_dict(one.state_dict())
         seen = []
-        one.denoiser.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
+        one.model.denoiser.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
         obs = keypoint_obs(batch_size=3)
         with torch.inference_mode():
             for _ in range(4):

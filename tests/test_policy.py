@@ -12,7 +12,7 @@ from lerobot_rdp import RollingDiffusionPolicy
 
 def count_evals(policy: RollingDiffusionPolicy) -> list[int]:
     calls = [0]
-    policy.denoiser.register_forward_hook(lambda *_: calls.__setitem__(0, calls[0] + 1))
+    policy.model.denoiser.register_forward_hook(lambda *_: calls.__setitem__(0, calls[0] + 1))
     return calls
 
 
@@ -43,7 +43,18 @@ def test_chunk_rolls_the_window():
     assert calls[0] == 9 + 4
 
 
-class OracleDenoiser(nn.Module):
+class StandInDenoiser(nn.Module):
+    """The denoiser's interface with no time embedding of its own (``forward`` reads ``tau``)."""
+
+    def __init__(self):
+        super().__init__()
+        self.time_embed = nn.Linear(1, 1)
+
+    def embed_time(self, tau):
+        return None
+
+
+class OracleDenoiser(StandInDenoiser):
     """Knows the true trajectory; checks that every window it sees sits on one noise path per token."""
 
     def __init__(self, policy: RollingDiffusionPolicy, traj: torch.Tensor):
@@ -55,7 +66,7 @@ class OracleDenoiser(nn.Module):
         k = 0 if self.calls < cfg.num_init_steps else 1 + (self.calls - cfg.num_init_steps) // cfg.num_inference_steps
         self.calls += 1
         x0 = self.traj[:, k : k + cfg.horizon]
-        alpha, sigma = (v[..., None] for v in self.policy.scheduler.alpha_sigma(tau))
+        alpha, sigma = (v[..., None] for v in self.policy.model.scheduler.alpha_sigma(tau))
         eps = torch.where(sigma > 0, (sample - alpha * x0) / sigma.clamp_min(1e-12), torch.zeros_like(x0))
         for w in range(cfg.horizon):
             if tau[0, w] > 0:  # the noise implied for absolute token k + w never changes
@@ -70,10 +81,10 @@ def test_policy_loop_with_oracle_reproduces_trajectory(prediction, steps):
     n = 30
     t = torch.linspace(0, 6, n + policy.config.horizon)
     traj = torch.stack([0.9 * torch.sin(t), 0.5 * torch.cos(t)], -1).expand(2, -1, -1)
-    policy.denoiser = OracleDenoiser(policy, traj)
+    policy.model.denoiser = OracleDenoiser(policy, traj)
     actions = torch.stack([policy.select_action(keypoint_obs(2)) for _ in range(n)], 1)
     torch.testing.assert_close(actions, traj[:, :n], atol=1e-4, rtol=0)
-    assert policy.denoiser.calls == policy.config.num_init_steps + (n - 1) * steps
+    assert policy.model.denoiser.calls == policy.config.num_init_steps + (n - 1) * steps
 
 
 def test_same_seed_same_actions():
@@ -90,7 +101,7 @@ def test_save_load_round_trip_is_bit_exact(tmp_path):
     torch.manual_seed(0)
     policy = RollingDiffusionPolicy(small_config(inputs=image_features(), spatial_softmax_num_keypoints=8)).eval()
     policy.save_pretrained(tmp_path)
-    assert {p.name for p in tmp_path.iterdir()} == {"config.json", "model.safetensors"}
+    assert {p.name for p in tmp_path.iterdir()} == {"config.json", "model.safetensors"}  # no EMA kept yet
     loaded = RollingDiffusionPolicy.from_pretrained(tmp_path).eval()
     assert loaded.config == policy.config
     for (k, a), (k2, b) in zip(policy.state_dict().items(), loaded.state_dict().items(), strict=True):
@@ -127,7 +138,7 @@ def test_loss_falls_when_overfitting_one_batch():
     assert per_sample.shape == (16,)
 
 
-class ZeroDenoiser(nn.Module):
+class ZeroDenoiser(StandInDenoiser):
     def forward(self, sample, tau, cond, time_emb=None):
         return torch.zeros_like(sample)
 
@@ -136,7 +147,7 @@ def test_padding_and_clean_tokens_are_masked():
     """With a denoiser that predicts 0 and sample prediction, the loss is the mean of ``a^2`` over
     the tokens that are neither padding nor already clean."""
     policy = RollingDiffusionPolicy(small_config(p_init=1.0)).train()
-    policy.denoiser = ZeroDenoiser()
+    policy.model.denoiser = ZeroDenoiser()
     batch = {
         "observation.state": torch.rand(4, 2, 2),
         "observation.environment_state": torch.rand(4, 2, 16),
@@ -146,7 +157,7 @@ def test_padding_and_clean_tokens_are_masked():
     batch["action_is_pad"][:, 5:] = True
     batch["action"][:, 5:] = 1e3  # garbage in the padded part must not reach the loss
     tau = torch.tensor([0.0, 0.1, 0.5, 1.0])[:, None] * torch.linspace(0, 1, 8)  # sample 0: all clean
-    policy.scheduler.sample_training_times = lambda *args, **kwargs: tau
+    policy.model.scheduler.sample_training_times = lambda *args, **kwargs: tau
     loss, _ = policy.forward(batch, reduction="none")
     valid = (tau > 0) & ~batch["action_is_pad"]
     expected = [(batch["action"][i][valid[i]] ** 2).mean() if valid[i].any() else torch.tensor(0.0) for i in range(4)]

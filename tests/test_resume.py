@@ -35,6 +35,7 @@ from conftest import BIN, run_cli
 from safetensors.torch import load_file
 
 from lerobot_rdp import RollingDiffusionPolicy
+from lerobot_rdp.modeling_rolling_diffusion import TRAINING_WEIGHTS_NAME
 
 pytestmark = pytest.mark.slow
 
@@ -52,7 +53,14 @@ COMMON = [
 
 
 def _weights(ckpt: Path) -> dict[str, torch.Tensor]:
-    return load_file(str(ckpt / "pretrained_model" / "model.safetensors"))
+    """The raw training weights (model.safetensors holds their EMA)."""
+    saved = load_file(str(ckpt / "pretrained_model" / TRAINING_WEIGHTS_NAME))
+    return {k: v for k, v in saved.items() if k.startswith("raw.")}
+
+
+def _ema(ckpt: Path) -> tuple[dict[str, torch.Tensor], int]:
+    saved = load_file(str(ckpt / "pretrained_model" / TRAINING_WEIGHTS_NAME))
+    return load_file(str(ckpt / "pretrained_model" / "model.safetensors")), int(saved["ema_step"].item())
 
 
 def _state(ckpt: Path) -> tuple[dict, dict, dict, list]:
@@ -94,10 +102,10 @@ def runs_private_rng(synthetic_dataset, tmp_path_factory):
 
 def _lrs() -> list[float]:
     """The learning rate of each update, from LeRobot's own scheduler config."""
-    from lerobot.optim import DiffuserSchedulerConfig
+    from conftest import small_config
 
     opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=LR)
-    sched = DiffuserSchedulerConfig(name="cosine", num_warmup_steps=WARMUP).build(opt, STEPS)
+    sched = small_config(scheduler_warmup_steps=WARMUP).get_scheduler_preset().build(opt, STEPS)
     lrs = []
     for _ in range(STEPS):
         lrs.append(opt.param_groups[0]["lr"])
@@ -146,6 +154,11 @@ def test_resume_is_bit_exact_with_a_private_loader_rng(runs_private_rng):
     full, resumed, _ = runs_private_rng
     w4, w4_resumed = _weights(full / "000004"), _weights(resumed / "000004")
     assert all(torch.equal(w4[k], w4_resumed[k]) for k in w4)
+    # The EMA went on from the checkpoint's average and step count, not from the raw weights.
+    (ema_f, step_f), (ema_r, step_r) = _ema(full / "000004"), _ema(resumed / "000004")
+    assert step_f == step_r == STEPS
+    assert all(torch.equal(ema_f[k], ema_r[k]) for k in ema_f)
+    assert not all(torch.equal(ema_f[k], w4["raw." + k]) for k in ema_f)
     opt_f, opt_r = _state(full / "000004")[2], _state(resumed / "000004")[2]
     assert all(torch.equal(opt_f[k], opt_r[k]) for k in opt_f)
 

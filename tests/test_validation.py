@@ -71,12 +71,12 @@ def test_nonfinite_observation_hold_repeats_last_action():
     policy = RollingDiffusionPolicy(small_config(on_nonfinite_observation="hold")).eval()
     obs = keypoint_obs(3)
     first = policy.select_action(obs)
-    window = policy._window.clone()
+    window = policy.state.window.clone()
     bad = {k: v.clone() for k, v in obs.items()}
     bad["observation.environment_state"][2, 3] = float("inf")
     second = policy.select_action(bad)
     assert torch.equal(second[2], first[2])  # held
-    assert torch.equal(policy._window[2], window[2])  # its window did not move
+    assert torch.equal(policy.state.window[2], window[2])  # its window did not move
     assert not torch.equal(second[0], first[0])  # the others went on
     assert torch.isfinite(second).all()
 

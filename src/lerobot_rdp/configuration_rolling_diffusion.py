@@ -11,7 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
-from lerobot.optim import AdamConfig, DiffuserSchedulerConfig
+from lerobot.optim import AdamConfig
+from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from .rolling_scheduler import NOISE_SCHEDULES, PREDICTION_TYPES
@@ -104,6 +105,17 @@ class RollingDiffusionConfig(PreTrainedConfig):
     p_init: float = 0.1
     loss_weighting: str = "none"
     do_mask_loss_for_padding: bool = True
+    # Independent (time, noise) draws per loaded window in one step. Loading a sample costs far more
+    # than the denoiser's pass on it on a CPU, so extra draws add learning at little cost per step.
+    num_noise_draws: int = 1
+
+    # Exponential moving average of the weights (Diffusion Policy's EMAModel: decay
+    # 1 - (1 + step) ** -ema_power within [ema_min_decay, ema_max_decay]), updated by `policy.update()`
+    # after every optimizer step. Checkpoints' model.safetensors holds the average.
+    use_ema: bool = True
+    ema_power: float = 0.75
+    ema_min_decay: float = 0.0
+    ema_max_decay: float = 0.9999
 
     # Inference safety and speed.
     on_nonfinite_observation: str = "raise"
@@ -114,15 +126,22 @@ class RollingDiffusionConfig(PreTrainedConfig):
     optimizer_betas: tuple[float, float] = (0.95, 0.999)
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 1e-6
-    scheduler_name: str = "cosine"
+    scheduler_name: str = "cosine"  # the one shape of get_scheduler_preset; kept so older configs load
     scheduler_warmup_steps: int = 500
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self._check_positive(
             "n_obs_steps", "horizon", "n_action_steps", "dim_model", "n_heads", "n_layers",
-            "dim_feedforward", "diffusion_step_embed_dim", "num_train_timesteps",
+            "dim_feedforward", "diffusion_step_embed_dim", "num_train_timesteps", "num_noise_draws",
         )
+        if not 0.0 <= self.ema_min_decay <= self.ema_max_decay < 1.0:
+            raise ValueError(
+                f"EMA decays must satisfy 0 <= ema_min_decay <= ema_max_decay < 1, got "
+                f"{self.ema_min_decay} and {self.ema_max_decay}."
+            )
+        if self.ema_power <= 0:
+            raise ValueError(f"`ema_power` must be > 0, got {self.ema_power}.")
         if self.inference_threads is not None and self.inference_threads < 1:
             raise ValueError(
                 f"`inference_threads` must be >= 1 (or null to keep torch's thread count), got "
@@ -154,6 +173,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
         self._check_choice("loss_weighting", LOSS_WEIGHTINGS)
         self._check_choice("on_nonfinite_observation", NONFINITE_POLICIES)
         self._check_choice("feedforward_activation", FEEDFORWARD_ACTIVATIONS)
+        self._check_choice("scheduler_name", ("cosine",))
         if self.noise_schedule == "cosine" and self.prediction_type == "epsilon":
             raise ValueError(
                 "prediction_type='epsilon' cannot recover the clean action at tau = 1 under the 'cosine' "
@@ -197,8 +217,10 @@ class RollingDiffusionConfig(PreTrainedConfig):
             weight_decay=self.optimizer_weight_decay,
         )
 
-    def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
-        return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
+    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig:
+        """Linear warm-up, then cosine to zero over the rest of training: the curve of diffusers'
+        ``cosine`` schedule, which Diffusion Policy uses, built by LeRobot without diffusers."""
+        return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
 
     def validate_features(self) -> None:
         """Refuse feature sets the policy can't use, saying what to change."""

@@ -4,25 +4,37 @@ The policy keeps a window of ``horizon`` future actions, each at its own noise l
 call after ``reset()`` an init phase of ``num_init_steps`` evaluations turns pure noise into a rolling
 window; after that every call runs ``num_inference_steps`` evaluations (1 by default), emits the now
 clean first action, and appends fresh noise at the far end.
+
+This module holds LeRobot's protocol (``select_action``, ``predict_action_chunk``, ``reset``, input
+checks, the hold rule for non-finite observations, EMA weights in checkpoints); the math is in
+``rolling_model`` and the episode state in ``rolling_state``.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import torch
-import torch.nn.functional as F  # noqa: N812
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
+from safetensors.torch import load_file, save_file
 from torch import Tensor
 
 from .checkpoint import load_checked
 from .configuration_rolling_diffusion import RollingDiffusionConfig
-from .denoiser import RollingTransformerDenoiser
+from .ema import ParameterEMA
 from .model_card import build_model_card
-from .observation_encoder import RollingObservationEncoder
-from .rolling_scheduler import RollingDiffusionScheduler, StepCoefficients
+from .rolling_model import RollingDiffusionModel
+from .rolling_state import RollingState
+
+# Beside model.safetensors (the EMA weights) in a training checkpoint: the raw weights and the EMA's
+# step, so that `lerobot-train --resume=true` carries on exactly. Not pushed to the Hub.
+TRAINING_WEIGHTS_NAME = "training_weights.safetensors"
+_RAW_PREFIX = "raw."
+_EMA_STEP_KEY = "ema_step"
 
 
 class RollingDiffusionPolicy(PreTrainedPolicy):
@@ -37,43 +49,106 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
-        self.obs_encoder = RollingObservationEncoder(config)
-        self.action_dim = config.action_feature.shape[0]
-        self.denoiser = RollingTransformerDenoiser(
-            action_dim=self.action_dim,
-            cond_dim=self.obs_encoder.feature_dim,
-            n_obs_steps=config.n_obs_steps,
-            horizon=config.horizon,
-            dim_model=config.dim_model,
-            n_heads=config.n_heads,
-            n_layers=config.n_layers,
-            dim_feedforward=config.dim_feedforward,
-            dropout=config.dropout,
-            activation=config.feedforward_activation,
-            time_embed_dim=config.diffusion_step_embed_dim,
-        )
-        self.scheduler = RollingDiffusionScheduler(
-            window_size=config.horizon,
-            noise_schedule=config.noise_schedule,
-            prediction_type=config.prediction_type,
-            clip_sample=config.clip_sample,
-            clip_sample_range=config.clip_sample_range,
-            num_inference_steps=config.num_inference_steps,
-            num_init_steps=config.num_init_steps,
-            num_train_timesteps=config.num_train_timesteps,
-        )
-        self._time_emb_cache: dict[tuple, Tensor] = {}  # survives reset(); see _time_embedding
-        self._time_emb_weights: tuple = ()
-        self.reset()
+        self.model = RollingDiffusionModel(config)
+        self.action_dim = self.model.action_dim
+        self._register_load_state_dict_pre_hook(_nest_flat_keys)
+        self.ema = ParameterEMA(self, config.ema_power, config.ema_min_decay, config.ema_max_decay) \
+            if config.use_ema else None
+        self._raw_weights: dict[str, Tensor] | None = None  # set while eval() holds the EMA weights
+        self._pending_training_weights: Path | None = None  # from a checkpoint, applied on train()
+        self._hub_save = False
+        self.state = RollingState()
 
     def get_optim_params(self) -> dict:
         return self.parameters()
 
+    # ------------------------------------------------------------------------------ EMA weights
+    def update(self) -> None:
+        """Called by ``lerobot-train`` after every optimizer step: fold the new weights into the EMA."""
+        if self._raw_weights is not None:
+            raise RuntimeError("policy.update() folds training weights into the EMA: call policy.train() first.")
+        if self.ema is not None:
+            self.ema.update()
+
+    def train(self, mode: bool = True) -> RollingDiffusionPolicy:
+        """``eval()`` puts the EMA weights in the network, ``train()`` the raw ones back."""
+        if mode and self._raw_weights is not None:
+            self._copy_into_parameters(self._raw_weights)
+            self._raw_weights = None
+        if mode and self._pending_training_weights is not None:
+            self._resume_training_weights(self._pending_training_weights)
+        super().train(mode)
+        if not mode and self.ema is not None and self.ema.shadow is not None and self._raw_weights is None:
+            self._raw_weights = {k: p.detach().clone() for k, p in self.named_parameters()}
+            self._copy_into_parameters(self.ema.shadow)
+        return self
+
+    @torch.no_grad()
+    def _copy_into_parameters(self, values: dict[str, Tensor]) -> None:
+        for name, p in self.named_parameters():
+            p.copy_(values[name])
+
+    def _resume_training_weights(self, path: Path) -> None:
+        """The checkpoint's model.safetensors held the EMA; put its raw weights back and resume the EMA."""
+        self._pending_training_weights = None
+        saved = load_file(str(path), device=str(next(self.parameters()).device))
+        raw = {k[len(_RAW_PREFIX):]: v for k, v in saved.items() if k.startswith(_RAW_PREFIX)}
+        if set(raw) != {k for k, _ in self.named_parameters()}:
+            raise ValueError(f"'{path}' does not hold this policy's raw weights: it cannot resume from it.")
+        ema_weights = {k: p.detach().clone() for k, p in self.named_parameters()}
+        self._copy_into_parameters(raw)
+        self.ema.load(ema_weights, int(saved[_EMA_STEP_KEY].item()))
+
+    def _weights_to_save(self) -> tuple[dict[str, Tensor] | None, dict[str, Tensor] | None]:
+        """``(ema, raw)`` parameter values, or ``(None, None)`` when no EMA has been kept."""
+        if self.ema is None or self.ema.shadow is None:
+            return None, None
+        params = {k: p.detach() for k, p in self.named_parameters()}
+        if self._raw_weights is not None:  # eval mode: the network holds the EMA
+            return params, self._raw_weights
+        return self.ema.shadow, params
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """model.safetensors gets the EMA weights (what inference, ``lerobot-eval`` and the Hub use); a
+        training checkpoint also gets the raw weights for ``--resume``."""
+        ema, raw = self._weights_to_save()
+        if ema is None or state_dict is not None:
+            super()._save_pretrained(save_directory, state_dict=state_dict)
+            return
+        with self._holding(ema):
+            super()._save_pretrained(save_directory)
+        if not self._hub_save:
+            tensors = {_RAW_PREFIX + k: v.contiguous() for k, v in raw.items()}
+            tensors[_EMA_STEP_KEY] = torch.tensor([self.ema.step], dtype=torch.int64)
+            save_file(tensors, str(Path(save_directory) / TRAINING_WEIGHTS_NAME))
+
+    @contextmanager
+    def _holding(self, values: dict[str, Tensor]) -> Iterator[None]:
+        current = {k: p.detach().clone() for k, p in self.named_parameters()}
+        self._copy_into_parameters(values)
+        try:
+            yield
+        finally:
+            self._copy_into_parameters(current)
+
+    def push_model_to_hub(self, *args, **kwargs):
+        """LeRobot's push, with the EMA weights only (no raw training weights)."""
+        self._hub_save = True
+        try:
+            return super().push_model_to_hub(*args, **kwargs)
+        finally:
+            self._hub_save = False
+
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
         """LeRobot's loader, with clear errors for another policy type's checkpoint, an unknown
-        config field and a corrupt model.safetensors (see ``lerobot_rdp.checkpoint``)."""
-        return load_checked(super().from_pretrained, pretrained_name_or_path, config=config, **kwargs)
+        config field and a corrupt model.safetensors (see ``lerobot_rdp.checkpoint``). A training
+        checkpoint's raw weights are kept aside for ``train()`` (``--resume``)."""
+        policy = load_checked(super().from_pretrained, pretrained_name_or_path, config=config, **kwargs)
+        training = Path(pretrained_name_or_path) / TRAINING_WEIGHTS_NAME
+        if policy.ema is not None and os.path.isdir(pretrained_name_or_path) and training.is_file():
+            policy._pending_training_weights = training
+        return policy
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):  # noqa: A002
         """The Hub README.md: what RDP is, how to install the plugin, train/eval commands, S and K_init
@@ -84,37 +159,44 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
     # ---------------------------------------------------------------------------------- inference
     def reset(self) -> None:
         """Forget the window and the observation history. Call on every ``env.reset()``."""
-        self._window: Tensor | None = None  # (B, W, A), normalised actions at rolling t = 1
-        self._history: Tensor | None = None  # (B, n_obs_steps, F), cached per-frame features
-        self._last_action: Tensor | None = None  # (B, A), for on_nonfinite_observation="hold"
-        # For inspection (plots, drift checks): the last step's clean-window estimate and the window
-        # it left, just before the shift, when token w sits at tau = w / W.
-        self.last_prediction: Tensor | None = None  # (B, W, A)
-        self.last_window: Tensor | None = None  # (B, W, A)
+        self.state = RollingState()
+
+    @property
+    def last_prediction(self) -> Tensor | None:
+        """The last step's clean-window estimate ``(B, W, A)`` (for plots and drift checks)."""
+        return self.state.last_prediction
+
+    @property
+    def last_window(self) -> Tensor | None:
+        """The window ``(B, W, A)`` just before the last shift, token ``w`` at ``tau = w / W``."""
+        return self.state.last_window
 
     def set_inference_steps(self, num_inference_steps: int, num_init_steps: int | None = None) -> None:
         """Change ``S`` (and ``K_init``) of a trained policy without retraining; takes effect at once."""
         self.config.num_inference_steps = num_inference_steps
         if num_init_steps is not None:
             self.config.num_init_steps = num_init_steps
-        self.scheduler.set_timesteps(self.config.num_inference_steps, self.config.num_init_steps)
+        self.model.scheduler.set_timesteps(self.config.num_inference_steps, self.config.num_init_steps)
 
     @torch.no_grad()
-    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None,
+                      fresh_noise: Tensor | None = None) -> Tensor:
         """One (normalised) action per environment, ``(B, A)``.
 
         First call after ``reset()``: ``num_init_steps`` network evaluations. Every later call:
-        ``num_inference_steps``. ``noise`` (``(B, W, A)``) optionally fixes the initial window.
+        ``num_inference_steps``. ``noise`` ``(B, W, A)`` fixes the initial window (first call after
+        ``reset()`` only); ``fresh_noise`` ``(B, A)`` is the token appended after this call's shift. Both
+        default to draws from torch's generator; passing them lets another runtime reproduce the call.
         """
         with intra_op_threads(self.config.inference_threads):
             cond, bad = self._observe(batch)
-            old_window = self._window
-            action = self._advance(cond, noise)
+            old_window = self.state.window
+            action = self._advance(cond, noise, fresh_noise)
             if bad is not None:  # on_nonfinite_observation="hold": those environments keep their state
-                action = torch.where(bad[:, None], self._last_action, action)
+                action = torch.where(bad[:, None], self.state.last_action, action)
                 if old_window is not None:
-                    self._window = torch.where(bad[:, None, None], old_window, self._window)
-        self._last_action = action
+                    self.state.window = torch.where(bad[:, None, None], old_window, self.state.window)
+        self.state.last_action = action
         return action
 
     @torch.no_grad()
@@ -133,71 +215,44 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
                 raise ValueError("predict_action_chunk cannot hold actions for non-finite observations.")
             chunk = [self._advance(cond, noise if i == 0 else None)
                      for i in range(self.config.n_action_steps)]
-        self._last_action = chunk[-1]
+        self.state.last_action = chunk[-1]
         return torch.stack(chunk, dim=1)
 
     def _observe(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
         """Encode the newest frame only and push it into the cached history ``(B, n_obs, F)``."""
         self._check_inputs(batch, time_dim=False)
         batch_size = self._batch_size(batch)
-        if self._history is not None and self._history.shape[0] != batch_size:
+        if self.state.batch_size is not None and self.state.batch_size != batch_size:
             raise RuntimeError(
                 f"select_action got a batch of {batch_size} environments, but the rolling window holds "
-                f"{self._history.shape[0]}. Call policy.reset() whenever the number of environments changes."
+                f"{self.state.batch_size}. Call policy.reset() whenever the number of environments changes."
             )
         bad = self._nonfinite_rows(batch)
         if bad is not None:
             batch = {k: torch.nan_to_num(v, 0.0, 0.0, 0.0) if k in self.config.input_features else v
                      for k, v in batch.items()}
-        frame = self.obs_encoder(batch)  # (B, F)
-        if self._history is None:  # first call: repeat the frame, as DiffusionPolicy's queues do
-            self._history = frame.unsqueeze(1).repeat(1, self.config.n_obs_steps, 1)
-        else:
-            new = torch.cat([self._history[:, 1:], frame.unsqueeze(1)], dim=1)
-            self._history = new if bad is None else torch.where(bad[:, None, None], self._history, new)
-        return self._history, bad
+        frame = self.model.obs_encoder(batch)  # (B, F)
+        return self.state.push_frame(frame, self.config.n_obs_steps, keep=bad), bad
 
-    def _advance(self, cond: Tensor, noise: Tensor | None = None) -> Tensor:
+    def _advance(self, cond: Tensor, noise: Tensor | None = None, fresh_noise: Tensor | None = None) -> Tensor:
         """Denoise the window to rolling t = 0, emit its clean first action and shift."""
-        if self.scheduler.device != cond.device:  # once per device (and after set_inference_steps)
-            self.scheduler.to(cond.device)
-        if self._window is None:
-            window = noise if noise is not None else torch.randn(
-                cond.shape[0], self.config.horizon, self.action_dim, device=cond.device, dtype=cond.dtype
-            )
-            window = self._sweep(window, self.scheduler.init_steps, cond)
+        shape = (cond.shape[0], self.config.horizon, self.action_dim)
+        if self.state.window is None:
+            if noise is None:
+                noise = torch.randn(shape, device=cond.device, dtype=cond.dtype)
+            elif tuple(noise.shape) != shape:
+                raise ValueError(f"`noise` must have shape (B, W, A) = {shape}, got {tuple(noise.shape)}.")
+            window, prediction = self.model.sweep(noise.to(cond), cond, init=True)
         else:
-            window = self._sweep(self._window, self.scheduler.rolling_steps, cond)
-        self.last_window = window
-        fresh = torch.randn(window.shape[0], self.action_dim, device=window.device, dtype=window.dtype)
-        action, self._window = self.scheduler.shift(window, fresh)
+            window, prediction = self.model.sweep(self.state.window, cond, init=False)
+        self.state.last_window, self.state.last_prediction = window, prediction
+        if fresh_noise is None:
+            fresh_noise = torch.randn(shape[0], shape[2], device=window.device, dtype=window.dtype)
+        elif tuple(fresh_noise.shape) != (shape[0], shape[2]):
+            raise ValueError(f"`fresh_noise` must have shape (B, A) = {(shape[0], shape[2])}, "
+                             f"got {tuple(fresh_noise.shape)}.")
+        action, self.state.window = self.model.scheduler.shift(window, fresh_noise.to(window))
         return action
-
-    def _sweep(self, window: Tensor, steps: list[StepCoefficients], cond: Tensor) -> Tensor:
-        """Run one phase: a network evaluation per step of the scheduler's ``rolling_steps`` or
-        ``init_steps``."""
-        for coefficients in steps:
-            out = self.denoiser(window, coefficients.tau_from.expand(window.shape[0], -1), cond,
-                                self._time_embedding(coefficients, window))
-            step = self.scheduler.step_with(out, coefficients, window)
-            window, self.last_prediction = step.prev_sample, step.pred_original_sample
-        return window
-
-    def _time_embedding(self, step: StepCoefficients, like: Tensor) -> Tensor | None:
-        """The time embedding ``(1, W, D)`` of one step's row ``tau_from``, cached at inference: the same
-        rows come back every call. The key holds the row's values (``step.key``, the scheduler's host-side
-        copy, so an accelerator never syncs for it) and the embedding weights' storage and version
-        counters, so training steps, ``load_state_dict`` or ``.to()`` invalidate it."""
-        if self.training or torch.is_grad_enabled() or not hasattr(self.denoiser, "embed_time"):
-            return None  # training, or a stand-in denoiser (tests) that embeds time itself
-        weights = tuple((p.data_ptr(), p._version) for p in self.denoiser.time_embed.parameters())
-        tau_row = step.tau_from
-        key = (step.key if step.key is not None else tuple(tau_row.tolist()), like.device, like.dtype)
-        if weights != self._time_emb_weights:
-            self._time_emb_cache, self._time_emb_weights = {}, weights
-        if key not in self._time_emb_cache:
-            self._time_emb_cache[key] = self.denoiser.embed_time(tau_row[None].to(like.dtype))
-        return self._time_emb_cache[key]
 
     # ----------------------------------------------------------------------------------- training
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
@@ -208,36 +263,12 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
         self._check_inputs(batch, time_dim=True)
         if ACTION not in batch:
             raise KeyError(f"The training batch has no '{ACTION}'; got keys {sorted(batch)}.")
-        actions = batch[ACTION]
-        if actions.shape[1] != self.config.horizon:
+        if batch[ACTION].shape[1] != self.config.horizon:
             raise ValueError(
-                f"'{ACTION}' has {actions.shape[1]} steps but the window `horizon` is {self.config.horizon}: "
-                "build the dataset with this config's `action_delta_indices`."
+                f"'{ACTION}' has {batch[ACTION].shape[1]} steps but the window `horizon` is "
+                f"{self.config.horizon}: build the dataset with this config's `action_delta_indices`."
             )
-        cond = self.obs_encoder(batch)  # (B, n_obs, F)
-        tau = self.scheduler.sample_training_times(actions.shape[0], self.config.p_init, actions.device)
-        noise = torch.randn_like(actions)
-        pred = self.denoiser(self.scheduler.add_noise(actions, noise, tau), tau, cond)
-        target = self.scheduler.get_target(actions, noise, tau)
-        token_loss = F.mse_loss(pred, target, reduction="none").mean(-1)  # (B, W)
-
-        mask = tau > 0  # a token at tau = 0 is already clean: nothing to predict
-        if self.config.do_mask_loss_for_padding and "action_is_pad" in batch:
-            mask = mask & ~batch["action_is_pad"]
-        weight = mask.float() * self._loss_weight(tau)
-        per_sample = (token_loss * weight).sum(1) / weight.sum(1).clamp_min(1e-8)
-        loss = per_sample if reduction == "none" else per_sample.mean()
-        return loss, {"masked_fraction": 1.0 - mask.float().mean().item()}
-
-    def _loss_weight(self, tau: Tensor) -> Tensor:
-        """Min-SNR-5 weighting (Hang et al.) expressed for the prediction target, or uniform."""
-        if self.config.loss_weighting == "none":
-            return torch.ones_like(tau)
-        alpha, sigma = self.scheduler.alpha_sigma(tau)
-        snr = alpha**2 / sigma.clamp_min(1e-4) ** 2
-        # Min-SNR puts min(SNR, 5) on the clean-action MSE; each target's MSE is that times these.
-        per_target = {"sample": torch.ones_like(snr), "epsilon": snr, "v_prediction": snr + 1}
-        return snr.clamp(max=5.0) / per_target[self.config.prediction_type].clamp_min(1e-8)
+        return self.model.compute_loss(batch, reduction)
 
     # ----------------------------------------------------------------------------------- checking
     def _batch_size(self, batch: dict[str, Tensor]) -> int:
@@ -274,7 +305,7 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
             bad = rows if bad is None else bad | rows
         envs = bad.nonzero().flatten().tolist()
         keys = [k for k in self.config.input_features if not torch.isfinite(batch[k]).all()]
-        if self.config.on_nonfinite_observation == "raise" or self._last_action is None:
+        if self.config.on_nonfinite_observation == "raise" or self.state.last_action is None:
             raise ValueError(
                 f"Non-finite values (NaN/inf) in {keys} for environment(s) {envs}. Fix the sensor stream, or "
                 "set `on_nonfinite_observation='hold'` to repeat the last action for those environments"
@@ -282,6 +313,15 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
                    if self.config.on_nonfinite_observation == "hold" else ".")
             )
         return bad
+
+
+def _nest_flat_keys(state_dict, prefix, *_args) -> None:
+    """Checkpoints written before the model/policy split keep ``obs_encoder.*`` / ``denoiser.*`` at the
+    top level; they now live under ``model.``."""
+    for key in list(state_dict):
+        rest = key[len(prefix):]
+        if key.startswith(prefix) and rest.split(".", 1)[0] in ("obs_encoder", "denoiser"):
+            state_dict[f"{prefix}model.{rest}"] = state_dict.pop(key)
 
 
 @contextmanager

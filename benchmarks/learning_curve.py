@@ -1,0 +1,268 @@
+"""Learning curves on Push-T: RDP against LeRobot's DiffusionPolicy at the same wall-clock budget.
+
+    python benchmarks/learning_curve.py                             # keypoints, 60 min each policy
+    python benchmarks/learning_curve.py --minutes 120 --policies rdp
+    python benchmarks/learning_curve.py --variant image --minutes 60
+    python benchmarks/learning_curve.py --raw-weights               # also score RDP without its EMA
+
+Each policy is trained with `lerobot-train` on the same imported Push-T data and seed. Its number of
+steps is set from the budget and its speed on this machine (measured by a short calibration run, kept
+in `calibration.json`), so the learning-rate schedule ends with the budget; `--checkpoints` evenly
+spaced checkpoints are saved. Every checkpoint is evaluated with `lerobot-eval` (`--episodes` per seed
+for each of `--eval-seeds`). Training minutes of a checkpoint come from the timestamps of
+`lerobot-train`'s own log lines.
+
+It resumes: run the same command again after a stop and a policy whose training did not finish goes on
+from its last checkpoint (`--resume=true`); evaluations already made are reused. Writes
+`learning_curve.json` and `learning_curve.png` (avg_max_reward and pc_success against training minutes
+and against steps; bars: spread over seeds) under outputs/learning_curve/<variant>/.
+
+Run nothing else heavy beside it: on a 2-core machine two torch jobs slow each other several-fold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import subprocess
+import sys
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+from pusht_quality import BIN, DP_ARGS, ENV, REPO, ensure_data
+
+# name -> (lerobot-train policy arguments, label). DP is LeRobot's DiffusionPolicy at the CPU size the
+# other benchmarks use (down_dims 64-128-256, DDIM-10), at its own lr and at RDP's.
+POLICIES = {
+    "rdp": (lambda variant: [f"--config_path={REPO / 'configs' / f'pusht_{variant}.json'}"],
+            "RDP (shipped config)"),
+    "dp": (lambda variant: DP_ARGS, "DP, lr 1e-4 (LeRobot's)"),
+    "dp_lr3e-4": (lambda variant: [*DP_ARGS, "--policy.optimizer_lr=3e-4"], "DP, lr 3e-4 (RDP's)"),
+}
+LOG_TIME = re.compile(r"^\S*INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) ")
+CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
+
+
+def run_logged(args: list[str], log: Path) -> None:
+    print("+", " ".join(map(str, args)), f"> {log}", flush=True)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("w") as f:
+        subprocess.run(list(map(str, args)), check=True, env=ENV, stdout=f, stderr=subprocess.STDOUT)
+
+
+def log_times(log: Path) -> tuple[datetime | None, dict[int, datetime]]:
+    """The first timestamp of a lerobot-train log and the time of each checkpoint it saved."""
+    start, saved = None, {}
+    stamp = None
+    for line in log.read_text(errors="replace").replace("\r", "\n").splitlines():
+        if m := LOG_TIME.match(line):
+            stamp = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S")
+            start = start or stamp
+        if (m := CHECKPOINT_LINE.search(line)) and stamp is not None:
+            saved[int(m.group(1))] = stamp
+    return start, saved
+
+
+def checkpoint_minutes(out: Path, name: str) -> dict[int, float]:
+    """Training minutes at each checkpoint, over all the parts of a resumed run. A part's time counts up
+    to its last checkpoint: work after it was lost and redone by the next part."""
+    minutes, offset = {}, 0.0
+    for log in sorted(out.glob(f"{name}_train_part*.log"), key=lambda p: int(p.stem.rsplit("part", 1)[1])):
+        start, saved = log_times(log)
+        if start is None or not saved:
+            continue
+        for step, when in saved.items():
+            minutes[step] = offset + (when - start).total_seconds() / 60
+        offset = max(minutes.values())
+    return minutes
+
+
+def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Namespace, out: Path) -> float:
+    """Seconds per training step of this policy here, from a short run (cached)."""
+    path = out / name / "calibration.json"
+    if path.exists():
+        return json.loads(path.read_text())["seconds_per_step"]
+    tmp = out / f"{name}_calibration"
+    shutil.rmtree(tmp, ignore_errors=True)
+    steps = 120
+    log = out / f"{name}_calibration.log"
+    run_logged([BIN / "lerobot-train", *policy_args, *common_train_args(args, data), f"--steps={steps}",
+                f"--save_freq={steps}", "--log_freq=20", f"--output_dir={tmp}"], log)
+    stamps = {}
+    stamp = None
+    for line in log.read_text(errors="replace").replace("\r", "\n").splitlines():
+        if m := LOG_TIME.match(line):
+            stamp = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S")
+        if (m := re.search(r" step:(\d+) ", line)) and stamp is not None:
+            stamps[int(m.group(1))] = stamp
+    first, last = 20, steps
+    seconds = (stamps[last] - stamps[first]).total_seconds() / (last - first)
+    shutil.rmtree(tmp, ignore_errors=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"seconds_per_step": seconds, "measured_steps": [first, last]}, indent=2))
+    return seconds
+
+
+def common_train_args(args: argparse.Namespace, data: Path) -> list[str]:
+    return [f"--dataset.repo_id=local/pusht_{args.variant}", f"--dataset.root={data}", f"--seed={args.seed}",
+            f"--batch_size={args.batch_size}", "--num_workers=1", "--wandb.enable=false",
+            "--policy.push_to_hub=false", "--env_eval_freq=0"]
+
+
+def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
+    """Train ``name`` to its step budget, resuming from its last checkpoint if a run was stopped."""
+    policy_args = POLICIES[name][0](args.variant)
+    run_dir = out / name
+    plan_path = out / f"{name}_plan.json"
+    if plan_path.exists():
+        plan = json.loads(plan_path.read_text())
+    else:
+        seconds = calibrate(name, policy_args, data, args, out)
+        steps = max(args.checkpoints, int(args.minutes * 60 / seconds) // args.checkpoints * args.checkpoints)
+        plan = {"minutes": args.minutes, "seconds_per_step": seconds, "steps": steps,
+                "save_freq": steps // args.checkpoints}
+        plan_path.write_text(json.dumps(plan, indent=2))
+    done = sorted(int(p.name) for p in (run_dir / "checkpoints").glob("[0-9]*")) if run_dir.exists() else []
+    if done and done[-1] >= plan["steps"]:
+        return
+    part = len(list(out.glob(f"{name}_train_part*.log")))
+    log = out / f"{name}_train_part{part}.log"
+    if done:
+        cfg = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+        run_logged([BIN / "lerobot-train", f"--config_path={cfg}", "--resume=true"], log)
+    else:
+        shutil.rmtree(run_dir, ignore_errors=True)  # a run stopped before its first checkpoint
+        run_logged([BIN / "lerobot-train", *policy_args, *common_train_args(args, data), f"--steps={plan['steps']}",
+                    f"--save_freq={plan['save_freq']}", "--log_freq=100", f"--output_dir={run_dir}"], log)
+
+
+def raw_weights_checkpoint(ckpt: Path, dest: Path) -> Path:
+    """A copy of an RDP checkpoint with its raw (non-EMA) weights in model.safetensors."""
+    from safetensors.torch import load_file, save_file
+
+    from lerobot_rdp.modeling_rolling_diffusion import TRAINING_WEIGHTS_NAME
+
+    if not (dest / "model.safetensors").exists():
+        shutil.copytree(ckpt, dest, dirs_exist_ok=True)
+        saved = load_file(str(ckpt / TRAINING_WEIGHTS_NAME))
+        raw = {k.removeprefix("raw."): v for k, v in saved.items() if k.startswith("raw.")}
+        save_file(raw, str(dest / "model.safetensors"), metadata={"format": "pt"})
+        (dest / TRAINING_WEIGHTS_NAME).unlink()
+    return dest
+
+
+def evaluate(ckpt: Path, eval_root: Path, args: argparse.Namespace) -> dict:
+    obs_type = "environment_state_agent_pos" if args.variant == "keypoints" else "pixels_agent_pos"
+    per_seed = []
+    for seed in args.eval_seeds:
+        eval_dir = eval_root / f"seed{seed}_ep{args.episodes}"
+        info = eval_dir / "eval_info.json"
+        if not info.exists():
+            tmp = eval_dir.with_name(eval_dir.name + "_partial")
+            shutil.rmtree(tmp, ignore_errors=True)
+            run_logged([BIN / "lerobot-eval", f"--policy.path={ckpt}", "--env.type=pusht",
+                        f"--env.obs_type={obs_type}", f"--eval.n_episodes={args.episodes}", "--eval.batch_size=10",
+                        "--eval.use_async_envs=false", f"--seed={seed}", f"--output_dir={tmp}"],
+                       eval_root / f"seed{seed}_ep{args.episodes}.log")
+            shutil.rmtree(eval_dir, ignore_errors=True)
+            tmp.rename(eval_dir)
+        per_seed.append(json.loads(info.read_text())["overall"])
+    reward = [o["avg_max_reward"] for o in per_seed]
+    success = [o["pc_success"] for o in per_seed]
+    return {"avg_max_reward": float(np.mean(reward)), "avg_max_reward_std": float(np.std(reward)),
+            "pc_success": float(np.mean(success)), "pc_success_std": float(np.std(success)),
+            "per_seed": [{"seed": s, "avg_max_reward": r, "pc_success": c}
+                         for s, r, c in zip(args.eval_seeds, reward, success, strict=True)]}
+
+
+def curve(name: str, args: argparse.Namespace, out: Path, raw: bool = False) -> list[dict]:
+    run_dir = out / name
+    minutes = checkpoint_minutes(out, name)
+    points = []
+    for ckpt_dir in sorted((run_dir / "checkpoints").glob("[0-9]*"), key=lambda p: int(p.name)):
+        step = int(ckpt_dir.name)
+        ckpt = ckpt_dir / "pretrained_model"
+        if raw:
+            ckpt = raw_weights_checkpoint(ckpt, out / f"{name}_raw" / ckpt_dir.name)
+        res = evaluate(ckpt, out / "eval" / (f"{name}_raw" if raw else name) / ckpt_dir.name, args)
+        points.append({"step": step, "minutes": round(minutes.get(step, float("nan")), 2), **res})
+    return points
+
+
+def plot(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharey="row")
+    for label, points in report["curves"].items():
+        if not points:
+            continue
+        for col, xkey in enumerate(("minutes", "step")):
+            x = [p[xkey] for p in points]
+            for row, (key, name) in enumerate((("avg_max_reward", "avg_max_reward"), ("pc_success", "pc_success (%)"))):
+                ax = axes[row, col]
+                ax.errorbar(x, [p[key] for p in points], yerr=[p[f"{key}_std"] for p in points], marker="o",
+                            capsize=3, label=label)
+                ax.set_ylabel(name)
+                ax.set_xlabel("training minutes" if xkey == "minutes" else "training steps")
+                ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(f"Push-T {report['variant']}: lerobot-train + lerobot-eval, {report['episodes']} episodes x seeds "
+                 f"{report['eval_seeds']} ({report['machine']})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--variant", choices=["keypoints", "image"], default="keypoints")
+    p.add_argument("--minutes", type=float, default=60.0, help="training budget of each policy")
+    p.add_argument("--policies", nargs="+", choices=list(POLICIES), default=list(POLICIES))
+    p.add_argument("--checkpoints", type=int, default=5, help="evenly spaced checkpoints per run")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--eval-seeds", type=int, nargs="+", default=[1000, 2000])
+    p.add_argument("--raw-weights", action="store_true", help="also evaluate RDP's raw (non-EMA) weights")
+    p.add_argument("--no-train", action="store_true", help="only evaluate and plot what is there")
+    p.add_argument("--out-dir", type=Path, default=None)
+    p.add_argument("--zarr", default=str(REPO.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr"))
+    args = p.parse_args()
+
+    out = args.out_dir or REPO / "outputs" / "learning_curve" / args.variant
+    out.mkdir(parents=True, exist_ok=True)
+    data = ensure_data(args.variant, args.zarr)
+    if not args.no_train:
+        for name in args.policies:
+            train(name, data, args, out)
+    curves = {}
+    for name in args.policies:
+        if (out / name / "checkpoints").exists():
+            curves[POLICIES[name][1]] = curve(name, args, out)
+            if args.raw_weights and name == "rdp":
+                curves[POLICIES[name][1] + ", raw weights (no EMA)"] = curve(name, args, out, raw=True)
+    import platform
+
+    report = {"variant": args.variant, "minutes_budget": args.minutes, "batch_size": args.batch_size,
+              "seed": args.seed, "episodes": args.episodes, "eval_seeds": args.eval_seeds,
+              "date": datetime.now().strftime("%Y-%m-%d"),
+              "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores", "curves": curves}
+    (out / "learning_curve.json").write_text(json.dumps(report, indent=2))
+    plot(report, out / "learning_curve.png")
+
+    print(f"\nPush-T {args.variant}: {args.episodes} episodes x eval seeds {args.eval_seeds}")
+    print(f"{'policy':<42} {'step':>6} {'min':>6} {'avg_max_reward':>16} {'pc_success':>12}")
+    for label, points in curves.items():
+        for pt in points:
+            print(f"{label:<42} {pt['step']:>6} {pt['minutes']:>6.1f} {pt['avg_max_reward']:>9.3f} ± "
+                  f"{pt['avg_max_reward_std']:.3f} {pt['pc_success']:>6.1f} ± {pt['pc_success_std']:.1f}")
+    print(f"\nwrote {out / 'learning_curve.json'} and {out / 'learning_curve.png'}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
