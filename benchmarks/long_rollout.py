@@ -24,7 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from lerobot_rdp.rollout import long_rollout, window_gaps  # noqa: E402
+from rollout import long_rollout, window_gaps  # noqa: E402
 
 
 def main() -> None:

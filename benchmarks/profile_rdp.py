@@ -10,11 +10,9 @@ between runs), with the same weights on both sides:
 2. Keypoints ``select_action`` as shipped (ReLU feed-forward layers, as configs/pusht_keypoints.json
    sets; each transformer layer's fused op called directly, on weights stored ``(in, out)``-contiguous;
    scheduler scales precomputed and folded in ``set_timesteps``), then with those changes undone one
-   at a time: GELU instead of ReLU (session 5's activation); the step unfolded into x0, eps
-   and the DDIM update from precomputed alpha / sigma (session 4's ~12 ops instead of 5); plus the
-   modules' own ``(out, in)`` weights; then the scales computed from the times at each step (as
-   session 3 did); plus the ``nn.TransformerEncoder`` modules, which check ~20 conditions in Python
-   before calling that op.
+   at a time, each row on top of the one before: GELU instead of ReLU; the modules' own ``(out, in)``
+   weights; the scales computed from the times at each step; the ``nn.TransformerEncoder`` modules,
+   which check ~20 conditions in Python before calling that op.
 3. Keypoints ``select_action`` under the torch profiler: CPU time per call and the share spent inside
    the transformer layers, for the shipped 4-layer denoiser and a 2-layer one.
 
@@ -36,7 +34,6 @@ from latency import (ENCODER, HORIZON, N_ACTION_STEPS, N_OBS_STEPS, OUTPUT, SETT
                      shipped_fields)
 
 from lerobot_rdp import RollingDiffusionConfig, RollingDiffusionPolicy, RollingDiffusionScheduler
-from lerobot_rdp.rolling_scheduler import RollingStepOutput
 
 
 def make(setting: str, **overrides) -> RollingDiffusionPolicy:
@@ -96,20 +93,18 @@ def encoder_ab(calls: int) -> dict[str, np.ndarray]:
 def layers_ab(calls: int) -> dict[str, np.ndarray]:
     """The shipped path against what it replaced, one change at a time, on the same weights (``make``
     seeds them, and the activation changes no parameter): GELU in the feed-forward layers instead of
-    ReLU (a trained policy would need retraining), the unfolded step, the weights' layout, the scheduler step fed the times instead of
-    precomputed scales (both through the ``step_with`` seam), and the ``nn.TransformerEncoder`` modules
-    instead of the fused op (``inference_layers``)."""
-    variants = {"shipped": (), "session 5: gelu": ("gelu",), "session 4: step unfolded": ("gelu", "unfold"),
-                "+ (out, in) weights": ("gelu", "unfold", "layout"),
+    ReLU (a trained policy would need retraining), the weights' layout, the scheduler step fed the times
+    instead of precomputed scales (through the ``step_with`` seam), and the ``nn.TransformerEncoder``
+    modules instead of the fused op (``inference_layers``)."""
+    variants = {"shipped": (), "GELU feed-forward": ("gelu",),
+                "+ (out, in) weights": ("gelu", "layout"),
                 "+ scales computed per step": ("gelu", "layout", "scales"),
-                "nn.TransformerEncoder": ("gelu", "layout", "scales", "modules")}
+                "+ nn.TransformerEncoder modules": ("gelu", "layout", "scales", "modules")}
     policies = {}
     for name, undo in variants.items():
         older = {"feedforward_activation": "gelu"} if "gelu" in undo else {}  # else the shipped config's
         policy = policies[name] = make("keypoints", **older)
         den, sched = policy.model.denoiser, policy.model.scheduler
-        if "unfold" in undo:
-            sched.step_with = unfolded_step(sched)
         if "layout" in undo:
             for weight in den.layer_linear_weights():
                 weight.data = weight.data.contiguous()
@@ -119,22 +114,6 @@ def layers_ab(calls: int) -> dict[str, np.ndarray]:
         if "modules" in undo:
             den.inference_layers = den.encoder.__call__
     return interleaved({name: cycling(p.select_action, "keypoints") for name, p in policies.items()}, calls)
-
-
-def unfolded_step(sched: RollingDiffusionScheduler) -> Callable:
-    """Session 4's ``step_with``: alpha / sigma at both ends precomputed per step, then x0, eps and the
-    DDIM update as separate ops (the shipped step folds them into per-token scales)."""
-    scales: dict[tuple, list[Tensor]] = {}
-
-    def step_with(out: Tensor, c, x: Tensor) -> RollingStepOutput:
-        if c.key not in scales:
-            scales[c.key] = [s.unsqueeze(-1) for s in (*sched.alpha_sigma(c.tau_from),
-                                                       *sched.alpha_sigma(c.tau_to))]
-        alpha_from, sigma_from, alpha_to, sigma_to = scales[c.key]
-        x0, eps = sched._predict(out, x, alpha_from, sigma_from)
-        return RollingStepOutput(torch.where(c.moving, alpha_to * x0 + sigma_to * eps, x), x0)
-
-    return step_with
 
 
 def layer_share(n_layers: int, calls: int) -> tuple[float, float]:

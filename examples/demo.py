@@ -55,8 +55,10 @@ def fresh_dir(base: Path) -> Path:
 
 
 def latency_ms(checkpoint: Path) -> dict[str, float]:
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from timing import select_action_latencies_ms
+
     from lerobot_rdp import RollingDiffusionPolicy
-    from lerobot_rdp.timing import select_action_latencies_ms
 
     times = select_action_latencies_ms(RollingDiffusionPolicy.from_pretrained(checkpoint))
     return {"p50": float(np.median(times)), "p99": float(np.percentile(times, 99))}

@@ -11,6 +11,8 @@ phase. Saves examples/rollout_window.png.
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import matplotlib
 
@@ -19,7 +21,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from lerobot_rdp.rollout import LoadedPolicy, make_pusht_env, policy_step  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from rollout import LoadedPolicy, make_pusht_env, policy_step  # noqa: E402
 
 WORKSPACE = 512.0  # gym-pusht's coordinates are pixels of a 512x512 workspace
 

@@ -39,3 +39,14 @@ def test_register_third_party_plugins_finds_the_policy():
     proc = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.startswith("OK RollingDiffusionConfig DataProcessorPipeline"), proc.stdout
+
+
+def test_init_annotates_the_config_class_itself():
+    """LeRobot's own policy tests check ``issubclass`` against this annotation, so it may not be a string."""
+    import inspect
+
+    from lerobot_rdp import RollingDiffusionConfig, RollingDiffusionPolicy
+
+    annotation = inspect.signature(RollingDiffusionPolicy.__init__).parameters["config"].annotation
+    assert annotation is RollingDiffusionConfig
+    assert RollingDiffusionPolicy.config_class is RollingDiffusionConfig

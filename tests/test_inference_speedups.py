@@ -209,3 +209,40 @@ def test_inference_threads_must_be_positive():
 def test_feedforward_activation_is_checked():
     with pytest.raises(ValueError, match="feedforward_activation"):
         small_config(feedforward_activation="swish")
+
+
+@pytest.mark.parametrize("case", ["op missing", "op raises", "autocast"])
+def test_fused_layers_fall_back_to_the_public_modules(case, monkeypatch):
+    """Where the private fused op is missing or cannot run, the ``nn.TransformerEncoder`` path runs and
+    gives the same output."""
+    from lerobot_rdp import inference_speedups
+
+    monkeypatch.setattr(inference_speedups, "_fused_failed", False)
+    torch.manual_seed(0)
+    den = RollingDiffusionPolicy(small_config()).eval().model.denoiser
+    x, tau, cond = torch.randn(2, 8, 2), torch.rand(2, 8), torch.randn(2, 2, den.cond_in.in_features)
+    with torch.inference_mode():
+        fused = den(x, tau, cond)
+    calls = []
+    for layer in den.encoder.layers:
+        layer.register_forward_hook(lambda *_: calls.append(1))
+    if case == "op missing":
+        monkeypatch.delattr(torch, "_transformer_encoder_layer_fwd")
+    elif case == "op raises":
+        def unavailable(*_args, **_kwargs):
+            raise NotImplementedError("no kernel for this device")
+        monkeypatch.setattr(torch, "_transformer_encoder_layer_fwd", unavailable)
+    with torch.inference_mode():
+        if case == "autocast":
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                out = den(x, tau, cond).float()
+            tol = 5e-2
+        elif case == "op raises":
+            with pytest.warns(UserWarning, match="fused transformer op unavailable"):
+                out = den(x, tau, cond)
+            tol = 1e-6
+        else:
+            out = den(x, tau, cond)
+            tol = 1e-6
+    assert len(calls) == len(den.encoder.layers), "the public modules ran"
+    torch.testing.assert_close(out, fused, rtol=tol, atol=tol)

@@ -163,3 +163,20 @@ def test_padding_and_clean_tokens_are_masked():
     expected = [(batch["action"][i][valid[i]] ** 2).mean() if valid[i].any() else torch.tensor(0.0) for i in range(4)]
     torch.testing.assert_close(loss, torch.stack(expected))
     assert loss.max() < 1.0
+
+
+def test_inference_history_is_stacked_as_in_training():
+    """The denoiser must see the cached frames exactly as training stacks a sample's observations
+    (oldest first, the newest last; the first frame repeated at an episode's start)."""
+    policy = RollingDiffusionPolicy(small_config(n_obs_steps=3)).eval()
+    frames = [keypoint_obs(2, seed=i) for i in range(5)]
+    seen = []
+    policy.model.denoiser.register_forward_hook(lambda _m, args, _out: seen.append(args[2].clone()))
+
+    def stacked(indices):
+        return policy.model.obs_encoder({k: torch.stack([frames[i][k] for i in indices], 1) for k in frames[0]})
+
+    for n, obs in enumerate(frames):
+        policy.select_action(obs)
+        want = stacked([max(0, i) for i in range(n - 2, n + 1)])
+        torch.testing.assert_close(seen[-1], want, rtol=0, atol=0)

@@ -33,6 +33,26 @@ def test_phases_connect_exactly(steps):
     assert s.init_schedule.shape == (6, W) and s.rolling_schedule.shape == (steps + 1, W)
 
 
+@pytest.mark.parametrize("steps,k_init", [(2, 3), (3, 5), (4, 16)])
+def test_every_row_of_both_phases_sits_on_its_equation(steps, k_init):
+    """Row k of each phase is the window's times at t_k = 1 - k / steps, written out from eq. 7
+    (rolling, tau_w = (w + t) / W) and eq. 8 (init, tau_w = clip(w / W + t, 0, 1)); the intermediate rows
+    are what S > 1 and the init phase feed the network, so none may drift off the equations."""
+    s = RollingDiffusionScheduler(W, num_inference_steps=steps, num_init_steps=k_init)
+    for k in range(steps + 1):
+        t = 1 - k / steps
+        want = torch.tensor([(w + t) / W for w in range(W)])
+        torch.testing.assert_close(s.rolling_schedule[k], want, rtol=0, atol=1e-6)
+        if k < steps:
+            torch.testing.assert_close(s.rolling_steps[k].tau_from, want, rtol=0, atol=1e-6)
+    for k in range(k_init + 1):
+        t = 1 - k / k_init
+        want = torch.tensor([min(max(w / W + t, 0.0), 1.0) for w in range(W)])
+        torch.testing.assert_close(s.init_schedule[k], want, rtol=0, atol=1e-6)
+        if k > 0:
+            torch.testing.assert_close(s.init_steps[k - 1].tau_to, want, rtol=0, atol=1e-6)
+
+
 def test_times_monotone_and_decreasing_in_t():
     s = RollingDiffusionScheduler(W)
     t = torch.rand(500)
@@ -138,6 +158,24 @@ def test_oracle_loop_reproduces_trajectory(schedule, prediction, steps, k_init):
     torch.testing.assert_close(torch.stack(emitted, 1), traj[:, :n_actions], atol=1e-4, rtol=0)
 
 
+def textbook_estimates(s: RollingDiffusionScheduler, output: torch.Tensor, sample: torch.Tensor,
+                       tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(x0_hat, eps_hat)`` from ``sample = alpha x0 + sigma eps`` and the prediction target, the clean
+    estimate clipped as in diffusers' DDIM step (eps from the unclipped one)."""
+    alpha, sigma = (v[..., None] for v in s.alpha_sigma(tau))
+    if s.prediction_type == "epsilon":
+        eps = output
+        x0 = (sample - sigma * eps) / alpha
+    elif s.prediction_type == "v_prediction":
+        x0, eps = alpha * sample - sigma * output, sigma * sample + alpha * output
+    else:
+        x0 = output
+        eps = torch.where(sigma > 0, (sample - alpha * x0) / sigma.clamp(min=1e-12), torch.zeros_like(x0))
+    if s.clip_sample:
+        x0 = x0.clamp(-s.clip_sample_range, s.clip_sample_range)
+    return x0, eps
+
+
 @pytest.mark.parametrize("schedule,prediction", [("cosine", "sample"), ("cosine", "v_prediction"),
                                                  ("squaredcos_cap_v2", "epsilon")])
 def test_precomputed_steps_equal_the_general_step(schedule, prediction):
@@ -153,8 +191,8 @@ def test_precomputed_steps_equal_the_general_step(schedule, prediction):
             want = s.step(out, rows[k].expand(3, -1), rows[k + 1], x)
             got = s.step_with(out, c, x)
             torch.testing.assert_close(got.prev_sample, want.prev_sample, rtol=1e-6, atol=1e-6)
-            # The folded scales against the textbook DDIM update, through predict_original's own path.
-            x0, eps = s.predict_original(out, x, rows[k].expand(3, -1))
+            # The folded scales against the textbook DDIM update, written out here.
+            x0, eps = textbook_estimates(s, out, x, rows[k].expand(3, -1))
             alpha_to, sigma_to = (v[..., None] for v in s.alpha_sigma(rows[k + 1].expand(3, -1)))
             ddim = torch.where(c.moving, alpha_to * x0 + sigma_to * eps, x)
             torch.testing.assert_close(got.prev_sample, ddim, rtol=1e-5, atol=1e-5)

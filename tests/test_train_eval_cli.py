@@ -98,7 +98,7 @@ def test_long_rollout_stays_finite_and_in_bounds(checkpoint):
     """A shorter version of benchmarks/long_rollout.py: chained episodes, the window never reset."""
     import numpy as np
 
-    from lerobot_rdp.rollout import long_rollout, window_gaps
+    from rollout import long_rollout, window_gaps  # benchmarks/, on sys.path (conftest)
 
     res = long_rollout(str(checkpoint), steps=400, episode_steps=100, seed=0)
     actions = res["actions"]

@@ -15,7 +15,7 @@ from lerobot.optim import AdamConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from .rolling_scheduler import NOISE_SCHEDULES, PREDICTION_TYPES
+from .rolling_scheduler import check_choice, check_schedule_and_target
 
 LOSS_WEIGHTINGS = ("none", "min_snr")
 NONFINITE_POLICIES = ("raise", "hold")
@@ -78,8 +78,8 @@ class RollingDiffusionConfig(PreTrainedConfig):
     use_group_norm: bool = True
     spatial_softmax_num_keypoints: int = 32
     use_separate_rgb_encoder_per_camera: bool = False
-    # In eval mode the convolutions run in channels-last memory format: 11-19% faster on CPU
-    # (oneDNN). Training always runs in the default layout; saved weights are always contiguous.
+    # In eval mode the convolutions run in channels-last memory format, which oneDNN runs faster on CPU
+    # (docs/benchmarks.md). Training always runs in the default layout; saved weights are contiguous.
     channels_last_inference: bool = True
 
     # Transformer denoiser over the W action tokens, the observation frames as prefix tokens.
@@ -87,9 +87,9 @@ class RollingDiffusionConfig(PreTrainedConfig):
     n_heads: int = 4
     n_layers: int = 4
     dim_feedforward: int = 512
-    # "relu" takes 9-14% off a keypoints call on CPU (GELU's erf is the dearest elementwise op of a layer)
-    # and trained as well on Push-T (docs/usage.md). A change of architecture: it needs retraining. The
-    # default stays "gelu", so checkpoints saved before this field existed load as they were trained.
+    # "relu" makes a keypoints call faster on CPU (GELU's erf is the dearest elementwise op of a layer)
+    # and trains as well on Push-T (docs/benchmarks.md). A change of architecture: it needs retraining.
+    # The default stays "gelu", so checkpoints saved before this field existed load as they were trained.
     feedforward_activation: str = "gelu"
     dropout: float = 0.0
     diffusion_step_embed_dim: int = 128
@@ -168,18 +168,11 @@ class RollingDiffusionConfig(PreTrainedConfig):
             raise ValueError(
                 f"`dim_model` ({self.dim_model}) must be divisible by `n_heads` ({self.n_heads})."
             )
-        self._check_choice("noise_schedule", NOISE_SCHEDULES)
-        self._check_choice("prediction_type", PREDICTION_TYPES)
+        check_schedule_and_target(self.noise_schedule, self.prediction_type)
         self._check_choice("loss_weighting", LOSS_WEIGHTINGS)
         self._check_choice("on_nonfinite_observation", NONFINITE_POLICIES)
         self._check_choice("feedforward_activation", FEEDFORWARD_ACTIVATIONS)
         self._check_choice("scheduler_name", ("cosine",))
-        if self.noise_schedule == "cosine" and self.prediction_type == "epsilon":
-            raise ValueError(
-                "prediction_type='epsilon' cannot recover the clean action at tau = 1 under the 'cosine' "
-                "noise_schedule (alpha(1) = 0). Use prediction_type='sample' or 'v_prediction', or "
-                "noise_schedule='squaredcos_cap_v2'."
-            )
         if not self.vision_backbone.startswith("resnet"):
             raise ValueError(f"`vision_backbone` must be a torchvision ResNet, got {self.vision_backbone!r}.")
         if self.use_group_norm and self.pretrained_backbone_weights:
@@ -205,8 +198,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
                 raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
 
     def _check_choice(self, name: str, choices: tuple[str, ...]) -> None:
-        if getattr(self, name) not in choices:
-            raise ValueError(f"`{name}` must be one of {choices}, got {getattr(self, name)!r}.")
+        check_choice(name, getattr(self, name), choices)
 
     # --------------------------------------------------------------------------------- LeRobot API
     def get_optimizer_preset(self) -> AdamConfig:

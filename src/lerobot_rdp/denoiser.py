@@ -11,6 +11,8 @@ import torch
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from torch import Tensor, nn
 
+from .inference_speedups import encoder_layers, set_linear_layout
+
 
 class RollingTransformerDenoiser(nn.Module):
     """Maps a noisy window ``(B, W, A)``, its times ``(B, W)`` and observation features
@@ -65,40 +67,18 @@ class RollingTransformerDenoiser(nn.Module):
         return self.head(self.norm_out(x[:, self.n_obs_steps :]))
 
     def train(self, mode: bool = True) -> RollingTransformerDenoiser:
-        """For inference (``eval()``) the layers' linear weights are stored ``(in, out)``-contiguous, as
-        transposed views: the same values, but at ~18 tokens MKL's GEMM runs up to twice as fast on that
-        layout (benchmarks/profile_rdp.py). Training restores the default layout; saved weights are
-        ordinary tensors either way (safetensors writes them contiguous)."""
+        """Inference (``eval()``) stores the layers' linear weights in the layout their GEMMs run fastest
+        on; training restores the default (see ``inference_speedups``)."""
         super().train(mode)
-        with torch.inference_mode(False), torch.no_grad():  # real parameters, even under inference_mode
-            for weight in self.layer_linear_weights():
-                weight.data = weight.data.contiguous() if mode else weight.data.t().contiguous().t()
+        set_linear_layout(self.layer_linear_weights(), inference=not mode)
         return self
+
+    def inference_layers(self, x: Tensor) -> Tensor:
+        """``self.encoder(x)`` at inference, fused where it can be (``inference_speedups.encoder_layers``)."""
+        return encoder_layers(self.encoder, x)
 
     def layer_linear_weights(self) -> list[nn.Parameter]:
         """The ``(out, in)`` weights of the transformer layers' projections (QKV, out, feed-forward)."""
         return [w for layer in self.encoder.layers
                 for w in (layer.self_attn.in_proj_weight, layer.self_attn.out_proj.weight,
                           layer.linear1.weight, layer.linear2.weight)]
-
-    def inference_layers(self, x: Tensor) -> Tensor:
-        """``self.encoder(x)`` at inference, through each layer's fused op (see ``_fused_layer``)."""
-        for layer in self.encoder.layers:
-            x = _fused_layer(layer, x)
-        return x
-
-
-def _fused_layer(layer: nn.TransformerEncoderLayer, x: Tensor) -> Tensor:
-    """The op ``nn.TransformerEncoderLayer`` itself dispatches to at inference (its "fast path"),
-    called without the ~20 Python checks in front of it: skipping them takes 15-22% off a keypoints
-    ``select_action`` on the 2-core VM (benchmarks/profile_rdp.py). The checks hold by construction
-    here: eval mode, no grad, no mask, batch-first, one packed QKV projection; the activation and the
-    norm placement are read from the layer, as its own fast path does."""
-    attn = layer.self_attn
-    return torch._transformer_encoder_layer_fwd(
-        x, attn.embed_dim, attn.num_heads, attn.in_proj_weight, attn.in_proj_bias,
-        attn.out_proj.weight, attn.out_proj.bias, layer.activation_relu_or_gelu == 2, layer.norm_first,
-        layer.norm1.eps,
-        layer.norm1.weight, layer.norm1.bias, layer.norm2.weight, layer.norm2.bias,
-        layer.linear1.weight, layer.linear1.bias, layer.linear2.weight, layer.linear2.bias, None, None,
-    )

@@ -10,12 +10,13 @@ checks, the hold rule for non-finite observations, EMA weights in checkpoints); 
 ``rolling_model`` and the episode state in ``rolling_state``.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: LeRobot's policy tests read the `config` annotation of
+# `__init__` as the config class itself.
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Self
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -70,7 +71,7 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
         if self.ema is not None:
             self.ema.update()
 
-    def train(self, mode: bool = True) -> RollingDiffusionPolicy:
+    def train(self, mode: bool = True) -> Self:
         """``eval()`` puts the EMA weights in the network, ``train()`` the raw ones back."""
         if mode and self._raw_weights is not None:
             self._copy_into_parameters(self._raw_weights)

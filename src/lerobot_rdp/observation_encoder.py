@@ -12,6 +12,7 @@ from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
 
 from .configuration_rolling_diffusion import RollingDiffusionConfig
+from .inference_speedups import set_conv_layout
 
 
 class RollingObservationEncoder(nn.Module):
@@ -35,14 +36,11 @@ class RollingObservationEncoder(nn.Module):
             self.feature_dim += self.rgb_encoder[0].feature_dim * len(self.image_keys)
 
     def train(self, mode: bool = True) -> RollingObservationEncoder:
-        """Channels-last convolutions for inference (``eval()``): oneDNN runs the ResNet 11-19% faster
-        on CPU in that layout (benchmarks/profile_rdp.py on the 2-core VM). Training keeps the default
-        layout, so saved weights are ordinary tensors."""
+        """Channels-last convolutions for inference (``eval()``), the default layout for training (see
+        ``inference_speedups``)."""
         super().train(mode)
         if self.image_keys and self.channels_last_inference:
-            # inference_mode(False): real parameters, even if eval() is called under inference_mode.
-            with torch.inference_mode(False):
-                self.rgb_encoder.to(memory_format=torch.contiguous_format if mode else torch.channels_last)
+            set_conv_layout(self.rgb_encoder, inference=not mode)
         return self
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:

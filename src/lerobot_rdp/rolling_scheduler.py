@@ -30,6 +30,24 @@ NOISE_SCHEDULES = ("cosine", "squaredcos_cap_v2")
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 
 
+def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    """One message for a setting outside its choices (the policy's config uses it too)."""
+    if value not in choices:
+        raise ValueError(f"`{name}` must be one of {choices}, got {value!r}.")
+
+
+def check_schedule_and_target(noise_schedule: str, prediction_type: str) -> None:
+    """Refuse the pairs that cannot give a clean estimate everywhere on [0, 1]."""
+    check_choice("noise_schedule", noise_schedule, NOISE_SCHEDULES)
+    check_choice("prediction_type", prediction_type, PREDICTION_TYPES)
+    if noise_schedule == "cosine" and prediction_type == "epsilon":
+        raise ValueError(
+            "prediction_type='epsilon' cannot recover the clean action at tau = 1 under the 'cosine' "
+            "noise_schedule (alpha(1) = 0). Use prediction_type='sample' or 'v_prediction', or "
+            "noise_schedule='squaredcos_cap_v2'."
+        )
+
+
 @dataclass
 class RollingStepOutput:
     """Result of one per-token DDIM step."""
@@ -57,8 +75,8 @@ class StepCoefficients:
     key: tuple[float, ...] | None = None  # tau_from's values, kept on the host (set_timesteps sets it)
 
     def to(self, device: torch.device | str) -> StepCoefficients:
-        tensors = (getattr(self, f).to(device) for f in self.__dataclass_fields__ if f != "key")
-        return StepCoefficients(*tensors, key=self.key)
+        tensors = {f: getattr(self, f).to(device) for f in self.__dataclass_fields__ if f != "key"}
+        return StepCoefficients(**tensors, key=self.key)
 
 
 class RollingDiffusionScheduler:
@@ -88,16 +106,7 @@ class RollingDiffusionScheduler:
     ) -> None:
         if window_size < 1:
             raise ValueError(f"window_size must be >= 1, got {window_size}.")
-        if noise_schedule not in NOISE_SCHEDULES:
-            raise ValueError(f"noise_schedule must be one of {NOISE_SCHEDULES}, got {noise_schedule!r}.")
-        if prediction_type not in PREDICTION_TYPES:
-            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}.")
-        if noise_schedule == "cosine" and prediction_type == "epsilon":
-            raise ValueError(
-                "prediction_type='epsilon' cannot recover the clean action at tau = 1 under the 'cosine' "
-                "schedule (alpha(1) = 0). Use prediction_type='sample' or 'v_prediction', or "
-                "noise_schedule='squaredcos_cap_v2'."
-            )
+        check_schedule_and_target(noise_schedule, prediction_type)
         self.window_size = window_size
         self.noise_schedule = noise_schedule
         self.prediction_type = prediction_type
@@ -227,30 +236,11 @@ class RollingDiffusionScheduler:
             eps_s = torch.where(sigma > 0, 1 / safe, zero)
             eps_o = torch.where(sigma > 0, -alpha / safe, zero)
         return StepCoefficients(
-            tau_from, tau_to, x0_s, x0_o, torch.where(moving, alpha_to, zero),
-            torch.where(moving, sigma_to * eps_s, zero), torch.where(moving, sigma_to * eps_o, zero), moving,
+            tau_from=tau_from, tau_to=tau_to, x0_from_sample=x0_s, x0_from_output=x0_o,
+            alpha_to=torch.where(moving, alpha_to, zero),
+            prev_from_sample=torch.where(moving, sigma_to * eps_s, zero),
+            prev_from_output=torch.where(moving, sigma_to * eps_o, zero), moving=moving,
         )
-
-    def predict_original(self, model_output: Tensor, sample: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
-        """Clean-window and noise estimates ``(x0_hat, eps_hat)`` from the denoiser's output."""
-        alpha, sigma = (s.unsqueeze(-1) for s in self.alpha_sigma(tau))
-        return self._predict(model_output, sample, alpha, sigma)
-
-    def _predict(self, model_output: Tensor, sample: Tensor, alpha: Tensor,
-                 sigma: Tensor) -> tuple[Tensor, Tensor]:
-        if self.prediction_type == "epsilon":
-            eps = model_output
-            x0 = (sample - sigma * eps) / alpha
-        elif self.prediction_type == "v_prediction":
-            x0 = alpha * sample - sigma * model_output
-            eps = sigma * sample + alpha * model_output
-        else:
-            x0 = model_output
-            # Where sigma = 0 the token is clean and no step moves it, so eps is never used there.
-            eps = torch.where(sigma > 0, (sample - alpha * x0) / sigma.clamp(min=1e-12), torch.zeros_like(x0))
-        if self.clip_sample:
-            x0 = x0.clamp(-self.clip_sample_range, self.clip_sample_range)
-        return x0, eps
 
     def step(self, model_output: Tensor, tau_from: Tensor, tau_to: Tensor, sample: Tensor) -> RollingStepOutput:
         """Move every token from ``tau_from`` to ``tau_to`` (both broadcastable to ``(B, W)``).
@@ -262,7 +252,13 @@ class RollingDiffusionScheduler:
 
     def step_with(self, model_output: Tensor, coefficients: StepCoefficients,
                   sample: Tensor) -> RollingStepOutput:
-        """``step`` with precomputed scales, e.g. one of ``rolling_steps`` / ``init_steps``: five
+        """The deterministic DDIM update (Song et al., "Denoising Diffusion Implicit Models", eq. 12 with
+        sigma_t = 0), per token: ``x_to = alpha_to * x0_hat + sigma_to * eps_hat``, from the clean and noise
+        estimates of the denoiser's output, each token from its own ``tau_from`` to ``tau_to``: the rolling
+        (RDP paper, eq. 7) or init (eq. 8) reparametrisation's rows. Tokens whose time does not change are
+        returned unchanged (the clean and pure-noise parts of the factorisation, eqs. 2-6).
+
+        The scales come precomputed (``rolling_steps`` / ``init_steps``, see ``StepCoefficients``): five
         elementwise ops under ``prediction_type="sample"``, seven otherwise."""
         c = coefficients
         if self.prediction_type == "sample":

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_rdp.pusht.import_pusht import TASK, build_features
+from lerobot_rdp.pusht.features import TASK, build_features
 
 
 def _features(image: bool, keypoints: bool) -> dict:

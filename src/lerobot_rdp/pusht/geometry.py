@@ -11,6 +11,7 @@ import warnings
 
 import numpy as np
 
+
 with warnings.catch_warnings():
     # pygame (imported by gym_pusht) warns about pkg_resources on import; it is noise here.
     warnings.filterwarnings("ignore", message=".*pkg_resources.*")
@@ -21,8 +22,6 @@ with warnings.catch_warnings():
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 #: gym-pusht's ``PushTEnv.success_threshold``: success means coverage > 95 %.
 SUCCESS_THRESHOLD = 0.95
-#: Number of values in gym-pusht's ``environment_state``: 8 keypoints x (x, y).
-N_KEYPOINT_VALUES = 16
 
 
 def make_block(block_pose: np.ndarray) -> tuple[pymunk.Body, list[pymunk.Poly]]:

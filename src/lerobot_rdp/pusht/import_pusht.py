@@ -27,13 +27,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_rdp.pusht.geometry import N_KEYPOINT_VALUES, PushTGeometry
-from lerobot_rdp.pusht.source import IMAGE_SHAPE, PushTZarr, load_pusht_zarr
-
-FPS = 10
-TASK = "Push the T-shaped block onto the T-shaped target."
-VARIANTS = ("image", "keypoints")
-_MOTORS = {"motors": ["motor_0", "motor_1"]}
+from lerobot_rdp.pusht.features import FPS, TASK, VARIANTS, build_features
+from lerobot_rdp.pusht.geometry import PushTGeometry
+from lerobot_rdp.pusht.source import PushTZarr, load_pusht_zarr
 
 
 @dataclass
@@ -54,33 +50,6 @@ class ImportPushTConfig:
     overwrite: bool = False
     # image variant only: store observation.image as video (AV1) instead of PNG frames.
     video: bool = False
-
-
-def build_features(variant: str, video: bool = False) -> dict[str, dict]:
-    """LeRobot feature spec; names/dtypes/shapes follow the Hub's lerobot/pusht ``info.json``."""
-    features: dict[str, dict] = {
-        "observation.state": {"dtype": "float32", "shape": (2,), "names": _MOTORS},
-        "action": {"dtype": "float32", "shape": (2,), "names": _MOTORS},
-        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
-        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
-        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
-    }
-    if variant == "image":
-        features["observation.image"] = {
-            "dtype": "video" if video else "image",
-            "shape": IMAGE_SHAPE,
-            "names": ["height", "width", "channel"],
-        }
-    elif variant == "keypoints":
-        names = [f"{axis}{k}" for k in range(N_KEYPOINT_VALUES // 2) for axis in ("x", "y")]
-        features["observation.environment_state"] = {
-            "dtype": "float32",
-            "shape": (N_KEYPOINT_VALUES,),
-            "names": names,
-        }
-    else:
-        raise ValueError(f"Unknown variant {variant!r}; use --variant=image or --variant=keypoints.")
-    return features
 
 
 def parse_episodes(spec: str | None, num_episodes: int) -> list[int]:

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-IMAGE_SHAPE = (96, 96, 3)
+from lerobot_rdp.pusht.features import IMAGE_SHAPE
+
 
 
 @dataclass

@@ -19,7 +19,7 @@ from lerobot.policies.factory import make_pre_post_processors
 from lerobot.processor import PolicyProcessorPipeline
 from tqdm import trange
 
-from .modeling_rolling_diffusion import RollingDiffusionPolicy
+from lerobot_rdp import RollingDiffusionPolicy
 
 
 @dataclass

@@ -7,7 +7,7 @@ import time
 import numpy as np
 import torch
 
-from .modeling_rolling_diffusion import RollingDiffusionPolicy
+from lerobot_rdp import RollingDiffusionPolicy
 
 
 def select_action_latencies_ms(policy: RollingDiffusionPolicy, calls: int = 300, threads: int = 2) -> np.ndarray:
