@@ -40,176 +40,20 @@ one setting is named after it.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 import math
 import os
-import platform
 import subprocess
 import sys
-import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
-from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig  # noqa: E402
-from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy  # noqa: E402
-from torch import Tensor, nn  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from lerobot_rdp import RollingDiffusionConfig, RollingDiffusionPolicy  # noqa: E402
-
-HORIZON, N_ACTION_STEPS, N_OBS_STEPS = 16, 8, 2
-ENCODER = dict(crop_shape=(84, 84), use_group_norm=True, pretrained_backbone_weights=None,
-               spatial_softmax_num_keypoints=32, use_separate_rgb_encoder_per_camera=False)
-SETTINGS: dict[str, dict[str, PolicyFeature]] = {
-    "image": {"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 96, 96)),
-              "observation.state": PolicyFeature(FeatureType.STATE, (2,))},
-    "keypoints": {"observation.state": PolicyFeature(FeatureType.STATE, (2,)),
-                  "observation.environment_state": PolicyFeature(FeatureType.ENV, (16,))},
-}
-POLICIES = ["RDP", "DP-DDIM10", "DP-DDPM100", "DP-DDIM10-small"]
-OUTPUT = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
-# RDP's denoiser and inference threads as shipped for each setting (configs/pusht_<setting>.json); the
-# rest is the default.
-SHIPPED_FIELDS = ("dim_model", "n_heads", "n_layers", "dim_feedforward", "feedforward_activation",
-                  "diffusion_step_embed_dim", "inference_threads")
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-
-
-def shipped_fields(setting: str) -> dict[str, int | str]:
-    path = CONFIGS / f"pusht_{setting}.json"
-    policy = json.loads(path.read_text())["policy"] if path.exists() else {}
-    return {k: policy[k] for k in SHIPPED_FIELDS if k in policy}
-
-
-@dataclass
-class Result:
-    name: str
-    description: str
-    params: int
-    denoiser_params: int
-    first_call_ms: float
-    first_call_nfe: int
-    steady_ms: list[float]  # one entry per steady-state select_action call
-    steady_nfe: list[int]
-    warmup_ms: list[float] = field(default_factory=list)
-    load_avg_1min: float = 0.0  # after the run: a busy machine inflates the tails
-
-    def stat(self, key: str) -> float:
-        x = np.asarray(self.steady_ms)
-        return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)), "max": float(x.max()),
-                "mean": float(x.mean()), "nfe": sum(self.steady_nfe) / len(self.steady_nfe)}[key]
-
-
-def n_params(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
-
-
-def make_rdp(features: dict[str, PolicyFeature], arch: dict[str, int | str],
-             device: str = "cpu") -> tuple[nn.Module, nn.Module]:
-    cfg = RollingDiffusionConfig(input_features=features, output_features=OUTPUT, device=device,
-                                 horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
-                                 **ENCODER, **arch)
-    policy = RollingDiffusionPolicy(cfg).to(device)
-    policy.set_inference_steps(1)  # S = 1 (already the default); K_init stays at the config's 16
-    return policy, policy.model.denoiser
-
-
-def make_dp(features: dict[str, PolicyFeature], scheduler: str, steps: int,
-            down_dims: tuple[int, ...] = (512, 1024, 2048),
-            device: str = "cpu") -> tuple[nn.Module, nn.Module]:
-    cfg = DiffusionConfig(input_features=features, output_features=OUTPUT, device=device,
-                          horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
-                          drop_n_last_frames=HORIZON - N_ACTION_STEPS - N_OBS_STEPS + 1,
-                          down_dims=down_dims, noise_scheduler_type=scheduler, num_train_timesteps=100,
-                          num_inference_steps=steps, **ENCODER)
-    policy = DiffusionPolicy(cfg).to(device)
-    if hasattr(policy.diffusion, "rgb_encoder"):  # the same conv layout as RDP's eval mode
-        policy.diffusion.rgb_encoder.to(memory_format=torch.channels_last)
-        policy.diffusion.rgb_encoder.register_forward_pre_hook(
-            lambda _, args: (args[0].contiguous(memory_format=torch.channels_last), *args[1:]))
-    return policy, policy.diffusion.unet
-
-
-def matched_down_dims(features: dict[str, PolicyFeature], target: int) -> tuple[int, int, int]:
-    """(b, 2b, 4b), b a multiple of n_groups = 8, whose U-Net size is closest to ``target``."""
-    best, best_gap = (8, 16, 32), math.inf
-    for base in range(8, 257, 8):
-        dims = (base, 2 * base, 4 * base)
-        size = n_params(make_dp(features, "DDIM", 10, dims)[1])
-        if abs(size - target) < best_gap:
-            best, best_gap = dims, abs(size - target)
-        if size > target:
-            break
-    return best
-
-
-def random_observation(features: dict[str, PolicyFeature], device: str = "cpu") -> dict[str, Tensor]:
-    """Normalised observations: images ~ N(0, 1) (MEAN_STD), states ~ U(-1, 1) (MIN_MAX)."""
-    return {k: torch.randn(1, *ft.shape, device=device) if ft.type is FeatureType.VISUAL
-            else torch.rand(1, *ft.shape, device=device) * 2 - 1
-            for k, ft in features.items()}
-
-
-def synchronizer(device: str) -> Callable[[], None]:
-    """What waits for the device's queued work, so a call's time is its whole compute; resolved once, out
-    of the timed window (nothing to wait for on the CPU)."""
-    if torch.device(device).type == "cuda":
-        return lambda: torch.cuda.synchronize(device)
-    return lambda: None
-
-
-def sleep_out_tick(elapsed: float, period: float) -> None:
-    """Sleep for the rest of a control tick of ``period`` s (none when back to back, or on an overrun)."""
-    if period > 0 and elapsed < period:
-        time.sleep(period - elapsed)
-
-
-def timed_calls(policy: nn.Module, counter: list[int], features: dict[str, PolicyFeature], n: int,
-                bar: tqdm, period: float = 0.0, device: str = "cpu") -> tuple[list[float], list[int]]:
-    """``n`` select_action calls; per-call wall time (ms) and network evaluations. ``period`` > 0: one
-    call per tick, sleeping out the rest of it (an overrun starts the next tick at once)."""
-    times, nfes = [], []
-    synchronize = synchronizer(device)
-    for _ in range(n):
-        tick = time.perf_counter()  # the tick holds the observation's making too, as a robot's would
-        obs = random_observation(features, device)
-        synchronize()
-        before = counter[0]
-        start = time.perf_counter()
-        policy.select_action(obs)
-        synchronize()  # an accelerator's action is ready only now
-        end = time.perf_counter()
-        times.append((end - start) * 1e3)
-        nfes.append(counter[0] - before)
-        bar.update(1)
-        sleep_out_tick(end - tick, period)
-    return times, nfes
-
-
-def benchmark(name: str, description: str, policy: nn.Module, denoiser: nn.Module,
-              features: dict[str, PolicyFeature], warmup: int, steady: int, period: float = 0.0,
-              device: str = "cpu") -> Result:
-    policy.eval()
-    counter = [0]
-    hook = denoiser.register_forward_hook(lambda *_: counter.__setitem__(0, counter[0] + 1))
-    with torch.inference_mode(), tqdm(total=warmup + 1 + steady, desc=f"{name:>14}", leave=False) as bar:
-        policy.reset()
-        warm_ms, _ = timed_calls(policy, counter, features, warmup, bar, period, device)
-        policy.reset()
-        first_ms, first_nfe = timed_calls(policy, counter, features, 1, bar, period, device)
-        steady_ms, steady_nfe = timed_calls(policy, counter, features, steady, bar, period, device)
-    hook.remove()
-    return Result(name, description, n_params(policy), n_params(denoiser), first_ms[0], first_nfe[0],
-                  steady_ms, steady_nfe, warm_ms, round(os.getloadavg()[0], 2))
+import numpy as np
+import torch
+from harness import Result, benchmark, machine_info, machine_jitter, n_params
+from latency_report import check_targets, format_table, late_fraction, load_results, plot
+from policy_builders import (N_ACTION_STEPS, N_OBS_STEPS, POLICIES, SETTINGS, make_dp, make_rdp,
+                             matched_down_dims, shipped_fields)
 
 
 def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], list[str], dict[str, float]]:
@@ -275,103 +119,6 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     return results, notes, jitter
 
 
-def machine_jitter(median_ms: float, n: int, period: float = 0.0, device: str = "cpu") -> dict[str, float]:
-    """p50 / p99 of a fixed workload (a loop of 256x256 matmuls) sized to ``median_ms``, timed like the
-    policies (``n`` calls, same pacing). The same work every call: its tail is the machine's, not a
-    policy's, and says how far below a p99 target a policy's median has to sit on this machine."""
-    a = torch.randn(256, 256, device=device)
-    synchronize = synchronizer(device)
-
-    def work(k: int) -> float:
-        synchronize()
-        start = time.perf_counter()
-        for _ in range(k):
-            torch.mm(a, a)
-        synchronize()
-        return (time.perf_counter() - start) * 1e3
-
-    per_matmul = float(np.median([work(20) for _ in range(15)])) / 20
-    k = max(1, round(median_ms / per_matmul))
-    for _ in range(3):  # refine on the median of whole calls, as they will be timed
-        k = max(1, round(k * median_ms / float(np.median([work(k) for _ in range(25)]))))
-    times = []
-    for _ in range(n):
-        times.append(work(k))
-        sleep_out_tick(times[-1] / 1e3, period)
-    x = np.asarray(times)
-    return {"matmuls": k, "p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
-            "max": float(x.max())}
-
-
-def late_fraction(r: Result, period_ms: float) -> float:
-    """Share of steady calls that overrun a control tick of ``period_ms``."""
-    return float(np.mean(np.asarray(r.steady_ms) > period_ms))
-
-
-def format_table(results: list[Result], period_ms: float = 0.0) -> str:
-    ref = results[0].stat("p99")
-    header = ["policy", "config", "params", "denoiser", "NFE/act", "1st NFE", "1st ms", "p50 ms", "p99 ms",
-              "max ms", "mean ms/act", "p99/RDP p99", "max/RDP p99"] + (["calls > tick"] if period_ms else [])
-    rows = [header] + [
-        [r.name, r.description, f"{r.params / 1e6:.2f}M", f"{r.denoiser_params / 1e6:.2f}M",
-         f"{r.stat('nfe'):.3g}",
-         str(r.first_call_nfe), f"{r.first_call_ms:.1f}", f"{r.stat('p50'):.2f}", f"{r.stat('p99'):.2f}",
-         f"{r.stat('max'):.1f}", f"{r.stat('mean'):.2f}", f"{r.stat('p99') / ref:.1f}x",
-         f"{r.stat('max') / ref:.1f}x"] + ([f"{late_fraction(r, period_ms):.1%}"] if period_ms else [])
-        for r in results]
-    widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
-    lines = ["  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
-             for row in rows]
-    return "\n".join([lines[0], "-" * len(lines[0]), *lines[1:]])
-
-
-def check_targets(setting: str, results: list[Result]) -> list[tuple[str, bool]]:
-    by = {r.name: r for r in results}
-    rdp = by["RDP"]
-    checks = [(f"RDP steady NFE/action == 1 at S=1 (got {rdp.stat('nfe'):.3g})", rdp.stat("nfe") == 1.0)]
-    if setting == "keypoints":
-        for key in ("p50", "p99"):
-            checks.append((f"keypoints RDP {key} <= 2 ms (got {rdp.stat(key):.3f})", rdp.stat(key) <= 2.0))
-    if setting == "image":
-        checks.append((f"image RDP p50 <= 20 ms (got {rdp.stat('p50'):.3f})", rdp.stat("p50") <= 20.0))
-        for name, factor in (("DP-DDIM10", 50), ("DP-DDPM100", 500)):
-            if name not in by:
-                continue
-            ratio = by[name].stat("max") / rdp.stat("p99")
-            checks.append((f"image {name} max / RDP p99 >= {factor}x (got {ratio:.0f}x)", ratio >= factor))
-    return checks
-
-
-def machine_info(threads: int, device: str = "cpu") -> dict[str, str | int | float]:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor() or "unknown")
-    accelerator = torch.cuda.get_device_name(device) if torch.device(device).type == "cuda" else "none"
-    return {"date": dt.datetime.now().isoformat(timespec="seconds"), "cpu": cpu, "device": device,
-            "accelerator": accelerator,
-            "logical_cpus": os.cpu_count() or 0,
-            "load_avg_1min": round(os.getloadavg()[0], 2), "torch": torch.__version__,
-            "threads": threads, "python": platform.python_version()}
-
-
-def plot(all_results: dict[str, list[Result]], path: Path, pacing: str) -> None:
-    fig, axes = plt.subplots(len(all_results), 2, figsize=(13, 4.2 * len(all_results)), squeeze=False)
-    for (setting, results), (ax_t, ax_c) in zip(all_results.items(), axes):
-        for r in results:
-            x = np.sort(r.steady_ms)
-            ax_t.plot(np.arange(1, len(r.steady_ms) + 1), r.steady_ms, lw=0.9, label=r.name)
-            ax_c.step(x, np.arange(1, len(x) + 1) / len(x), where="post", label=r.name)
-        ax_t.set(yscale="log", xlabel="steady-state call index (after the first call)",
-                 ylabel="select_action latency (ms)", title=f"{setting}: per-call latency ({pacing})")
-        ax_c.set(xscale="log", xlabel="select_action latency (ms)", ylabel="fraction of calls",
-                 title=f"{setting}: latency CDF")
-        for ax in (ax_t, ax_c):
-            ax.grid(True, which="both", alpha=0.3)
-            ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--settings", nargs="+", choices=list(SETTINGS), default=list(SETTINGS))
@@ -404,25 +151,13 @@ def parse_args() -> argparse.Namespace:
     return args
 
 
-def child_argv(argv: list[str], setting: str) -> list[str]:
-    """This run's arguments with ``--settings`` narrowed to ``setting``, for a fresh process."""
-    out, skipping = [], False
-    for token in argv:
-        if token == "--settings" or token.startswith("--settings="):
-            skipping = token == "--settings"
-            continue
-        if skipping and not token.startswith("--"):
-            continue
-        skipping = False
-        out.append(token)
-    return [*out, "--settings", setting, "--no-plot"]
-
-
-def load_results(path: Path) -> tuple[list[Result], bool]:
-    payload = json.loads(path.read_text())
-    fields = Result.__dataclass_fields__
-    results = [Result(**{k: v for k, v in p.items() if k in fields}) for p in payload["policies"]]
-    return results, all(c["pass"] for c in payload["checks"])
+def setting_command(args: argparse.Namespace, setting: str) -> list[str]:
+    """The command that times one setting in a fresh process, with this run's other options."""
+    return [sys.executable, __file__, "--settings", setting, "--calls", str(args.calls),
+            "--warmup", str(args.warmup), "--policies", *args.policies,
+            "--dp-ddpm-chunks", str(args.dp_ddpm_chunks), "--threads", str(args.threads),
+            "--rate", str(args.rate), "--device", args.device, "--seed", str(args.seed),
+            "--out-dir", str(args.out_dir), "--no-plot"]
 
 
 def main() -> None:
@@ -434,10 +169,9 @@ def main() -> None:
     all_results, all_ok = {}, True
     if len(args.settings) > 1:
         # Each setting in a fresh process, as a deployed policy runs: after the image setting's
-        # 250M-parameter DPs, the keypoints RDP calls ran 1.4x slower in the same process (p50 1.65-1.80
-        # against 1.21 ms alone, 2026-12-13).
+        # 250M-parameter DPs, keypoints RDP calls run slower in the same process (docs/benchmarks.md).
         for setting in args.settings:
-            subprocess.run([sys.executable, __file__, *child_argv(sys.argv[1:], setting)], check=True)
+            subprocess.run(setting_command(args, setting), check=True)
             all_results[setting], ok = load_results(args.out_dir / f"latency_{setting}{suffix}.json")
             all_ok &= ok
     else:

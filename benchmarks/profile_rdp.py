@@ -30,8 +30,8 @@ from collections.abc import Callable
 import numpy as np
 import torch
 from torch import Tensor
-from latency import (ENCODER, HORIZON, N_ACTION_STEPS, N_OBS_STEPS, OUTPUT, SETTINGS, random_observation,
-                     shipped_fields)
+from harness import random_observation
+from policy_builders import ENCODER, HORIZON, N_ACTION_STEPS, N_OBS_STEPS, OUTPUT, SETTINGS, shipped_fields
 
 from lerobot_rdp import RollingDiffusionConfig, RollingDiffusionPolicy, RollingDiffusionScheduler
 

@@ -107,7 +107,7 @@ def sweep_latencies_ms(ckpt: Path, configs: list[tuple[int, int]], calls: int = 
     """Median ``select_action`` ms of each (S, K_init), measured together after the evaluations: calls in
     rounds, each round starting with the next configuration, so the VM's drift hits all of them alike."""
     from lerobot_rdp import RollingDiffusionPolicy
-    from timing import select_action_latencies_ms
+    from harness import select_action_latencies_ms
 
     policies = []
     for steps, k_init in configs:

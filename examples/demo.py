@@ -56,7 +56,7 @@ def fresh_dir(base: Path) -> Path:
 
 def latency_ms(checkpoint: Path) -> dict[str, float]:
     sys.path.insert(0, str(REPO / "benchmarks"))
-    from timing import select_action_latencies_ms
+    from harness import select_action_latencies_ms
 
     from lerobot_rdp import RollingDiffusionPolicy
 

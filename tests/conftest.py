@@ -15,7 +15,7 @@ from lerobot_rdp import RollingDiffusionConfig
 from lerobot_rdp.data.synthetic import make_synthetic_pusht
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))  # the benchmarks' helpers (rollout, timing) are tested too
+sys.path.insert(0, str(REPO / "benchmarks"))  # the benchmarks' helpers (rollout, harness) are tested too
 BIN = Path(sys.executable).parent
 
 

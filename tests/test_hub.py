@@ -176,6 +176,9 @@ def test_pushed_model_card(pushed_run):
     assert "| Noise schedule | `cosine` |" in text and "| Init-sample fraction in training `p_init` | 0.1 |" in text
     assert "| Training steps | 2 |" in text and "| Episodes:" not in text
     assert "| Denoiser | transformer, dim 32, 1 layers, 2 heads, relu |" in text
+    assert "| Weights | exponential moving average of the training weights (power 0.75, max decay 0.9999) |" in text
+    assert "| (time, noise) draws per window in training | 1 |" in text
+    assert "not on PyPI yet" in text
     policy_params = sum(p.numel() for p in _load(pushed_run.repo).parameters())
     assert f"| Parameters | {policy_params:,} |" in text
 

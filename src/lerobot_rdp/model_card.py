@@ -23,7 +23,10 @@ if TYPE_CHECKING:
 
     from .modeling_rolling_diffusion import RollingDiffusionPolicy
 
-INSTALL_COMMAND = "pip install lerobot_policy_rdp"
+INSTALL_COMMAND = """\
+# lerobot_policy_rdp is not on PyPI yet: install it from a clone of its repository
+git clone <lerobot_rdp repository URL> lerobot_rdp && pip install ./lerobot_rdp
+# once published: pip install lerobot_policy_rdp"""
 REQUIRED_METADATA = ("license", "library_name", "pipeline_tag", "tags")
 
 TEMPLATE = """\
@@ -109,6 +112,8 @@ lerobot-train \\
 | Observation steps | {{ rdp.n_obs_steps }} |
 | Actions per `predict_action_chunk` | {{ rdp.n_action_steps }} |
 | Denoiser | transformer, dim {{ rdp.dim_model }}, {{ rdp.n_layers }} layers, {{ rdp.n_heads }} heads, {{ rdp.feedforward_activation }} |
+| Weights | {% if rdp.use_ema %}exponential moving average of the training weights (power {{ rdp.ema_power }}, max decay {{ rdp.ema_max_decay }}){% else %}the training weights (no EMA){% endif %} |
+| (time, noise) draws per window in training | {{ rdp.num_noise_draws }} |
 {% if rdp.image %}| Vision backbone | {{ rdp.vision_backbone }}{% if rdp.use_group_norm %} (GroupNorm){% endif %} |
 {% endif %}{% if rdp.num_parameters %}| Parameters | {{ "{:,}".format(rdp.num_parameters) }} |
 {% endif %}
@@ -165,7 +170,8 @@ def rdp_context(policy: RollingDiffusionPolicy) -> dict[str, Any]:
     cfg = policy.config
     names = ("horizon", "num_inference_steps", "num_init_steps", "p_init", "prediction_type",
              "noise_schedule", "n_obs_steps", "n_action_steps", "dim_model", "n_layers", "n_heads",
-             "feedforward_activation", "vision_backbone", "use_group_norm")
+             "feedforward_activation", "vision_backbone", "use_group_norm", "use_ema", "ema_power",
+             "ema_max_decay", "num_noise_draws")
     ctx = {name: getattr(cfg, name) for name in names}
     ctx["image"] = bool(cfg.image_features)
     ctx["env_state"] = cfg.env_state_feature is not None
