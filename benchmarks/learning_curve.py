@@ -3,7 +3,7 @@
     python benchmarks/learning_curve.py                             # keypoints, 60 min each policy
     python benchmarks/learning_curve.py --minutes 120 --policies rdp
     python benchmarks/learning_curve.py --variant image --minutes 60
-    python benchmarks/learning_curve.py --raw-weights               # also score RDP without its EMA
+    python benchmarks/learning_curve.py --raw-weights               # also score RDP's last checkpoint without EMA
 
 Each policy is trained with `lerobot-train` on the same imported Push-T data and seed. Its number of
 steps is set from the budget and its speed on this machine (measured by a short calibration run, kept
@@ -182,7 +182,8 @@ def curve(name: str, args: argparse.Namespace, out: Path, raw: bool = False) -> 
     run_dir = out / name
     minutes = checkpoint_minutes(out, name)
     points = []
-    for ckpt_dir in sorted((run_dir / "checkpoints").glob("[0-9]*"), key=lambda p: int(p.name)):
+    ckpt_dirs = sorted((run_dir / "checkpoints").glob("[0-9]*"), key=lambda p: int(p.name))
+    for ckpt_dir in ckpt_dirs[-1:] if raw else ckpt_dirs:  # the raw weights: the last checkpoint only
         step = int(ckpt_dir.name)
         ckpt = ckpt_dir / "pretrained_model"
         if raw:
@@ -228,7 +229,8 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[1000, 2000])
-    p.add_argument("--raw-weights", action="store_true", help="also evaluate RDP's raw (non-EMA) weights")
+    p.add_argument("--raw-weights", action="store_true",
+                   help="also evaluate the raw (non-EMA) weights of RDP's last checkpoint")
     p.add_argument("--no-train", action="store_true", help="only evaluate and plot what is there")
     p.add_argument("--out-dir", type=Path, default=None)
     p.add_argument("--zarr", default=str(REPO.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr"))

@@ -1,0 +1,252 @@
+"""``lerobot-rdp-export``: a trained RDP checkpoint -> a self-contained ONNX folder for the torch-free
+runtime (``runtime/``, ``lerobot_rdp_runtime``).
+
+    lerobot-rdp-export --policy.path=<checkpoint dir or Hub id> --output_dir=<dir>
+
+What it writes:
+
+* ``encoder.onnx``: one frame's normalised observations -> its features ``(B, F)`` (the policy caches
+  features per frame, so a control step encodes only the newest one);
+* ``rolling_step.onnx``: one denoising step of the window, the denoiser plus the scheduler's DDIM update
+  (the same ``step_with`` the policy runs), fed the step's precomputed time embedding and scales;
+* ``steps.npz``: those inputs for every step of the init phase (``K_init``) and the rolling phase (``S``);
+* ``normalization.npz``: the checkpoint's pre/post-processor statistics;
+* ``manifest.json``: features, shapes, W, S, K_init, normalisation modes, opset, the checkpoint it came from.
+
+A control step is then ``1 + S`` ONNX Runtime calls. The export checks itself: ``onnx.checker``, then the
+same observations and noise through PyTorch and ONNX Runtime, failing past ``--tolerance``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from .modeling_rolling_diffusion import RollingDiffusionPolicy
+from .rolling_scheduler import StepCoefficients
+
+FORMAT_VERSION = 1
+STEP_INPUTS = ("window", "cond", "time_emb", "x0_from_sample", "x0_from_output", "alpha_to",
+               "prev_from_sample", "prev_from_output", "moving")
+COEFFICIENTS = STEP_INPUTS[3:]
+
+
+@dataclass
+class ExportPolicyConfig:
+    # A checkpoint folder (…/pretrained_model) or a Hub repo id.
+    path: str | None = None
+
+
+@dataclass
+class ExportConfig:
+    policy: ExportPolicyConfig = field(default_factory=ExportPolicyConfig)
+    # Where the exported folder goes; it must not exist unless --overwrite=true.
+    output_dir: Path | None = None
+    overwrite: bool = False
+    opset: int = 17
+    # Largest |ONNX - PyTorch| of the self-check, relative to the actions' magnitude.
+    tolerance: float = 1e-4
+
+
+class StaticCenterCrop(nn.Module):
+    """torchvision's ``CenterCrop`` (same offsets) on a known image size, as plain slicing: the traced
+    graph then holds constant offsets instead of shape arithmetic that tracing cannot follow."""
+
+    def __init__(self, image_hw: tuple[int, int], crop_hw: tuple[int, int]) -> None:
+        super().__init__()
+        (h, w), (ch, cw) = image_hw, crop_hw
+        self.top, self.left, self.height, self.width = int(round((h - ch) / 2.0)), int(round((w - cw) / 2.0)), ch, cw
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x[..., self.top:self.top + self.height, self.left:self.left + self.width]
+
+
+class FrameEncoder(nn.Module):
+    """The policy's observation encoder over one frame, inputs in the manifest's order."""
+
+    def __init__(self, policy: RollingDiffusionPolicy, keys: list[str]) -> None:
+        super().__init__()
+        self.encoder, self.keys = policy.model.obs_encoder, keys
+        c = policy.config
+        if c.image_features and c.crop_shape is not None:
+            if c.resize_shape is not None:
+                raise NotImplementedError("Export of a policy with `resize_shape` is not supported yet.")
+            image_hw = tuple(next(iter(c.image_features.values())).shape[1:])
+            for rgb in self.encoder.rgb_encoder:  # eval mode crops at the centre
+                rgb.center_crop = StaticCenterCrop(image_hw, tuple(c.crop_shape))
+
+    def forward(self, *inputs: Tensor) -> Tensor:
+        return self.encoder(dict(zip(self.keys, inputs, strict=True)))
+
+
+class RollingStep(nn.Module):
+    """One network evaluation and the scheduler's update on the window: what ``RollingDiffusionModel.sweep``
+    does per step, with the step's time embedding and scales as inputs."""
+
+    def __init__(self, policy: RollingDiffusionPolicy) -> None:
+        super().__init__()
+        self.denoiser, self.scheduler = policy.model.denoiser, policy.model.scheduler
+
+    def forward(self, window: Tensor, cond: Tensor, time_emb: Tensor, x0_from_sample: Tensor,
+                x0_from_output: Tensor, alpha_to: Tensor, prev_from_sample: Tensor, prev_from_output: Tensor,
+                moving: Tensor) -> Tensor:
+        out = self.denoiser(window, None, cond, time_emb)
+        c = StepCoefficients(tau_from=time_emb, tau_to=time_emb, x0_from_sample=x0_from_sample,
+                             x0_from_output=x0_from_output, alpha_to=alpha_to, prev_from_sample=prev_from_sample,
+                             prev_from_output=prev_from_output, moving=moving)
+        return self.scheduler.step_with(out, c, window).prev_sample
+
+
+def step_arrays(policy: RollingDiffusionPolicy, steps: list[StepCoefficients]) -> dict[str, np.ndarray]:
+    """Per-step inputs of ``rolling_step.onnx``, stacked over the steps of one phase."""
+    den = policy.model.denoiser
+    with torch.no_grad():
+        arrays = {"time_emb": np.stack([den.embed_time(c.tau_from[None].float()).numpy() for c in steps])}
+    for name in COEFFICIENTS:
+        arrays[name] = np.stack([getattr(c, name).cpu().numpy() for c in steps])
+    arrays["tau_from"] = np.stack([c.tau_from.cpu().numpy() for c in steps])
+    return arrays
+
+
+def normalization_stats(pre, post, keys: list[str]) -> tuple[dict[str, np.ndarray], dict[str, str], float]:
+    """The normaliser's statistics for ``keys`` and the action, their modes and its epsilon."""
+    from lerobot.processor.normalize_processor import NormalizerProcessorStep, UnnormalizerProcessorStep
+
+    norm = next(s for s in pre.steps if isinstance(s, NormalizerProcessorStep))
+    unnorm = next(s for s in post.steps if isinstance(s, UnnormalizerProcessorStep))
+    stats, modes = {}, {}
+    for step, names in ((norm, keys), (unnorm, ["action"])):
+        for key in names:
+            ft = step.features[key]
+            mode = step.norm_map.get(ft.type, None)
+            modes[key] = getattr(mode, "value", str(mode)) if mode is not None else "IDENTITY"
+            for stat, value in (step._tensor_stats.get(key) or {}).items():
+                stats[f"{key}.{stat}"] = value.detach().cpu().numpy().astype(np.float32)
+    return stats, modes, float(norm.eps)
+
+
+def export(cfg: ExportConfig) -> Path:
+    import onnx
+    from lerobot.policies.factory import make_pre_post_processors
+
+    if cfg.policy.path is None or cfg.output_dir is None:
+        raise ValueError("Give the checkpoint and the destination: --policy.path=<dir or Hub id> --output_dir=<dir>.")
+    out = Path(cfg.output_dir)
+    if out.exists() and not cfg.overwrite:
+        raise FileExistsError(f"{out} exists; pass --overwrite=true to replace it.")
+    policy = RollingDiffusionPolicy.from_pretrained(cfg.policy.path).to("cpu").eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(cfg.policy.path))
+    c = policy.config
+    keys = list(c.input_features)
+    stats, modes, eps = normalization_stats(pre, post, keys)
+    rename = next((dict(getattr(s, "rename_map", {})) for s in pre.steps if hasattr(s, "rename_map")), {})
+
+    tmp = Path(tempfile.mkdtemp(prefix=".export_", dir=out.parent if out.parent.exists() else None))
+    try:
+        feature_dim = policy.model.obs_encoder.feature_dim
+        example = {k: torch.zeros(1, *c.input_features[k].shape) for k in keys}
+        with torch.enable_grad():  # the modules' plain ops (the fused inference op does not export)
+            torch.onnx.export(FrameEncoder(policy, keys), tuple(example[k] for k in keys), str(tmp / "encoder.onnx"),
+                              input_names=keys, output_names=["features"], opset_version=cfg.opset,
+                              dynamic_axes={**{k: {0: "batch"} for k in keys}, "features": {0: "batch"}},
+                              dynamo=False)
+            rolling = step_arrays(policy, policy.model.scheduler.rolling_steps)
+            step0 = {k: torch.from_numpy(v[0]) for k, v in rolling.items() if k in STEP_INPUTS}
+            window = torch.zeros(1, c.horizon, policy.action_dim)
+            cond = torch.zeros(1, c.n_obs_steps, feature_dim)
+            torch.onnx.export(RollingStep(policy), (window, cond, *(step0[k] for k in STEP_INPUTS[2:])),
+                              str(tmp / "rolling_step.onnx"), input_names=list(STEP_INPUTS), output_names=["window_out"],
+                              opset_version=cfg.opset, dynamo=False,
+                              dynamic_axes={"window": {0: "batch"}, "cond": {0: "batch"}, "window_out": {0: "batch"}})
+        for name in ("encoder.onnx", "rolling_step.onnx"):
+            onnx.checker.check_model(onnx.load(str(tmp / name)), full_check=True)
+        init = step_arrays(policy, policy.model.scheduler.init_steps)
+        np.savez(tmp / "steps.npz", **{f"rolling.{k}": v for k, v in rolling.items()},
+                 **{f"init.{k}": v for k, v in init.items()})
+        np.savez(tmp / "normalization.npz", **stats)
+        manifest = {
+            "format": "lerobot_rdp_onnx", "format_version": FORMAT_VERSION, "source": str(cfg.policy.path),
+            "opset": cfg.opset, "horizon": c.horizon, "action_dim": policy.action_dim,
+            "n_obs_steps": c.n_obs_steps, "num_inference_steps": c.num_inference_steps,
+            "num_init_steps": c.num_init_steps, "feature_dim": feature_dim,
+            "inputs": {k: {"type": c.input_features[k].type.value, "shape": list(c.input_features[k].shape)}
+                       for k in keys},
+            "normalization": {"modes": modes, "eps": eps}, "rename_map": rename,
+            "on_nonfinite_observation": c.on_nonfinite_observation,
+            "step_inputs": list(STEP_INPUTS),
+        }
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        gap = self_check(policy, pre, post, tmp)
+        if not gap <= cfg.tolerance:
+            raise RuntimeError(f"ONNX Runtime and PyTorch disagree by {gap:.2e} (relative) > {cfg.tolerance:g}: "
+                               f"the export is not kept.")
+        manifest["self_check_relative_gap"] = gap
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        tmp.chmod(0o755)
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    logging.info(f"exported {cfg.policy.path} to {out} (self-check gap {gap:.1e})")
+    return out
+
+
+def parity_gap(policy: RollingDiffusionPolicy, pre, post, runner, observations: list[dict[str, np.ndarray]],
+               seed: int = 0) -> float:
+    """Largest |runtime - PyTorch| over consecutive calls fed the same raw observations and noise,
+    relative to the actions' largest magnitude."""
+    c = policy.config
+    batch = next(iter(observations[0].values())).shape[0]
+    rng = np.random.default_rng(seed)
+    policy.reset()
+    runner.reset()
+    gaps, scale = [], 1e-8
+    with torch.inference_mode():
+        for i, obs in enumerate(observations):
+            noise = rng.standard_normal((batch, c.horizon, policy.action_dim)).astype(np.float32) if i == 0 else None
+            fresh = rng.standard_normal((batch, policy.action_dim)).astype(np.float32)
+            normalised = pre({k: torch.from_numpy(v) for k, v in obs.items()})
+            action = policy.select_action(normalised, noise=None if noise is None else torch.from_numpy(noise),
+                                          fresh_noise=torch.from_numpy(fresh))
+            want = post(action).numpy()
+            got = runner.select_action(obs, noise=noise, fresh_noise=fresh)
+            gaps.append(float(np.abs(got - want).max()))
+            scale = max(scale, float(np.abs(want).max()))
+    return max(gaps) / scale
+
+
+def self_check(policy: RollingDiffusionPolicy, pre, post, folder: Path, calls: int = 12) -> float:
+    from lerobot_rdp_runtime import load  # installed with this package too (runtime/src)
+
+    runner = load(folder)
+    g = np.random.default_rng(1)
+    obs = [{k: random_raw(ft.shape, g, 2) for k, ft in policy.config.input_features.items()} for _ in range(calls)]
+    return parity_gap(policy, pre, post, runner, obs)
+
+
+def random_raw(shape, g: np.random.Generator, batch: int) -> np.ndarray:
+    """A raw observation in a plausible range: images in [0, 1], states around the data's scale."""
+    if len(shape) == 3:
+        return g.random((batch, *shape), dtype=np.float32)
+    return (g.random((batch, *shape), dtype=np.float32) * 500).astype(np.float32)
+
+
+def main() -> None:
+    import draccus
+
+    logging.basicConfig(level=logging.INFO)
+    out = export(draccus.parse(config_class=ExportConfig))
+    print(f"Wrote {out}. Run it without PyTorch: pip install ./runtime, then lerobot_rdp_runtime.load('{out}').")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,149 @@
+"""lerobot-rdp-export and the torch-free runtime: the same policy, without PyTorch."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import ACTION_FEATURES, BIN, image_features, keypoint_features, run_cli, small_config
+
+from lerobot_rdp import RollingDiffusionPolicy
+from lerobot_rdp.export import parity_gap, random_raw
+
+pytestmark = pytest.mark.slow
+
+
+def stats_for(features) -> dict[str, dict[str, torch.Tensor]]:
+    stats = {}
+    for key, ft in {**features, **ACTION_FEATURES}.items():
+        shape = (3, 1, 1) if len(ft.shape) == 3 else ft.shape
+        stats[key] = {"min": torch.full(shape, 10.0), "max": torch.full(shape, 500.0),
+                      "mean": torch.full(shape, 0.4), "std": torch.full(shape, 0.2)}
+    return stats
+
+
+def make_checkpoint(path: Path, features, **overrides) -> Path:
+    """A tiny trained-for-3-steps checkpoint with its processors, as lerobot-train leaves one."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    torch.manual_seed(0)
+    policy = RollingDiffusionPolicy(small_config(features, **overrides))
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
+    b = 4
+    batch = {k: torch.rand(b, policy.config.n_obs_steps, *ft.shape) for k, ft in features.items()}
+    batch["action"] = torch.rand(b, policy.config.horizon, 2) * 2 - 1
+    for _ in range(3):
+        policy.train()
+        policy.forward(batch)[0].backward()
+        opt.step()
+        opt.zero_grad()
+        policy.update()
+    policy.save_pretrained(path)
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=stats_for(features))
+    pre.save_pretrained(path)
+    post.save_pretrained(path)
+    return path
+
+
+@pytest.fixture(scope="module", params=["keypoints", "image"])
+def exported(request, tmp_path_factory):
+    base = tmp_path_factory.mktemp(f"export_{request.param}")
+    if request.param == "keypoints":
+        ckpt = make_checkpoint(base / "ckpt", keypoint_features(), num_inference_steps=2)
+    else:
+        ckpt = make_checkpoint(base / "ckpt", image_features(), spatial_softmax_num_keypoints=8,
+                               prediction_type="v_prediction")
+    out = base / "exported"
+    run_cli(["lerobot-rdp-export", f"--policy.path={ckpt}", f"--output_dir={out}"], cwd=base)
+    return ckpt, out
+
+
+def test_export_writes_a_self_contained_folder(exported):
+    ckpt, out = exported
+    assert {p.name for p in out.iterdir()} == {"encoder.onnx", "rolling_step.onnx", "steps.npz",
+                                               "normalization.npz", "manifest.json"}
+    m = json.loads((out / "manifest.json").read_text())
+    policy = RollingDiffusionPolicy.from_pretrained(ckpt)
+    assert m["horizon"] == policy.config.horizon and m["num_init_steps"] == policy.config.num_init_steps
+    assert m["num_inference_steps"] == policy.config.num_inference_steps
+    assert set(m["inputs"]) == set(policy.config.input_features)
+    assert m["self_check_relative_gap"] <= 1e-4
+    steps = np.load(out / "steps.npz")
+    assert steps["init.time_emb"].shape[0] == policy.config.num_init_steps
+    assert steps["rolling.time_emb"].shape[0] == policy.config.num_inference_steps
+
+
+def test_runtime_matches_pytorch_over_consecutive_calls(exported):
+    """Raw observations through LeRobot's processors and the policy, and through the runtime, with the
+    same noise: the actions agree within 1e-4 of their magnitude over 40 calls, batch 3."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    import lerobot_rdp_runtime
+
+    ckpt, out = exported
+    policy = RollingDiffusionPolicy.from_pretrained(ckpt)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    g = np.random.default_rng(0)
+    obs = [{k: random_raw(ft.shape, g, 3) for k, ft in policy.config.input_features.items()} for _ in range(40)]
+    gap = parity_gap(policy, pre, post, lerobot_rdp_runtime.load(out), obs, seed=3)
+    assert gap <= 1e-4, gap
+
+
+def test_runtime_refuses_bad_input(exported):
+    import lerobot_rdp_runtime
+
+    _, out = exported
+    runner = lerobot_rdp_runtime.load(out, seed=0)
+    m = json.loads((out / "manifest.json").read_text())
+    g = np.random.default_rng(0)
+    obs = {k: random_raw(tuple(v["shape"]), g, 2) for k, v in m["inputs"].items()}
+    key = next(iter(obs))
+    with pytest.raises(KeyError, match="missing"):
+        runner.select_action({k: v for k, v in obs.items() if k != key})
+    with pytest.raises(ValueError, match="shape"):
+        runner.select_action({**obs, key: obs[key][:, :1]})
+    bad = {k: v.copy() for k, v in obs.items()}
+    bad[key].reshape(2, -1)[1, 0] = np.nan
+    with pytest.raises(ValueError, match="Non-finite"):
+        runner.select_action(bad)
+    with pytest.raises(ValueError, match="noise"):
+        runner.select_action(obs, noise=np.zeros((2, 3, 2), np.float32))
+    assert runner.select_action(obs).shape == (2, 2)
+    with pytest.raises(RuntimeError, match="reset"):
+        runner.select_action({k: v[:1] for k, v in obs.items()})
+    with pytest.raises(FileNotFoundError, match="lerobot-rdp-export"):
+        lerobot_rdp_runtime.load(out.parent)
+
+
+def test_runtime_runs_without_torch(exported):
+    """Importing and running the runtime never imports torch (or LeRobot)."""
+    _, out = exported
+    script = textwrap.dedent(f"""
+        import sys, json
+        import numpy as np
+        import lerobot_rdp_runtime
+        m = json.loads(open({str(out / 'manifest.json')!r}).read())
+        runner = lerobot_rdp_runtime.load({str(out)!r}, threads=1, seed=0)
+        obs = {{k: np.random.rand(1, *v["shape"]).astype(np.float32) for k, v in m["inputs"].items()}}
+        actions = [runner.select_action(obs) for _ in range(5)]
+        assert all(a.shape == (1, m["action_dim"]) and np.isfinite(a).all() for a in actions)
+        leaked = sorted(k for k in sys.modules if k.split(".")[0] in ("torch", "lerobot", "lerobot_rdp"))
+        print("LEAKED", leaked)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "LEAKED []" in proc.stdout, proc.stdout
+
+
+def test_export_refuses_an_existing_folder(exported, tmp_path):
+    ckpt, _ = exported
+    (tmp_path / "taken").mkdir()
+    proc = subprocess.run([str(BIN / "lerobot-rdp-export"), f"--policy.path={ckpt}",
+                           f"--output_dir={tmp_path / 'taken'}"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "overwrite" in proc.stderr
