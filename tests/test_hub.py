@@ -179,6 +179,7 @@ def test_pushed_model_card(pushed_run):
     assert "| Weights | exponential moving average of the training weights (power 0.75, max decay 0.9999) |" in text
     assert "| (time, noise) draws per window in training | 1 |" in text
     assert "not on PyPI yet" in text
+    assert "lerobot-rdp-export --policy.path=" in text and "lerobot_rdp_runtime.load(" in text
     policy_params = sum(p.numel() for p in _load(pushed_run.repo).parameters())
     assert f"| Parameters | {policy_params:,} |" in text
 

@@ -85,6 +85,21 @@ policy.reset()  # on every env.reset()
 action = policy.select_action(batch)  # one action per call (S network evaluations)
 ```
 
+## Deploy without PyTorch
+
+```bash
+lerobot-rdp-export --policy.path={{ policy_repo_id | default("<hf_user>/<policy_repo_id>", true) }} --output_dir=rdp_onnx
+pip install ./lerobot_rdp/runtime   # on the robot computer: numpy and onnxruntime, no torch, no LeRobot
+```
+
+```python
+import lerobot_rdp_runtime
+
+runner = lerobot_rdp_runtime.load("rdp_onnx", threads=1)
+runner.reset()                               # on every env.reset()
+action = runner.select_action(observation)   # raw observations in, the action in env units out
+```
+
 ## Train your own
 
 ```bash
