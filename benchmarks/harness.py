@@ -157,3 +157,24 @@ def select_action_latencies_ms(policy: nn.Module, calls: int = 300, threads: int
             policy.select_action(obs)
             times.append((time.perf_counter() - start) * 1e3)
     return np.asarray(times)
+
+
+def interleaved(fns: dict[str, Callable[[], object]], calls: int, rounds: int = 6) -> dict[str, np.ndarray]:
+    """Per-call ms of each function, ``calls`` each, alternating in ``rounds`` blocks after a warm-up.
+    Each round starts with the next function, so none always runs first (that one runs measurably slower
+    on this VM)."""
+    times = {name: [] for name in fns}
+    names = list(fns)
+    with torch.inference_mode():
+        for fn in fns.values():
+            for _ in range(5):
+                fn()
+        for r in range(rounds):
+            for name in names[r % len(names):] + names[:r % len(names)]:
+                fn = fns[name]
+                for _ in range(calls // rounds):
+                    t0 = time.perf_counter()
+                    fn()
+                    times[name].append((time.perf_counter() - t0) * 1e3)
+    return {k: np.asarray(v) for k, v in times.items()}
+

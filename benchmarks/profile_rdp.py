@@ -24,13 +24,12 @@ applied).
 from __future__ import annotations
 
 import argparse
-import time
 from collections.abc import Callable
 
 import numpy as np
 import torch
 from torch import Tensor
-from harness import random_observation
+from harness import interleaved, random_observation
 from policy_builders import ENCODER, HORIZON, N_ACTION_STEPS, N_OBS_STEPS, OUTPUT, SETTINGS, shipped_fields
 
 from lerobot_rdp import RollingDiffusionConfig, RollingDiffusionPolicy, RollingDiffusionScheduler
@@ -45,26 +44,6 @@ def make(setting: str, **overrides) -> RollingDiffusionPolicy:
                                  horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
                                  **ENCODER, **{**arch, **overrides})
     return RollingDiffusionPolicy(cfg).eval()
-
-
-def interleaved(fns: dict[str, Callable[[], object]], calls: int, rounds: int = 6) -> dict[str, np.ndarray]:
-    """Per-call ms of each function, ``calls`` each, alternating in ``rounds`` blocks after a warm-up.
-    Each round starts with the next function, so none always runs first (that one runs measurably slower
-    on this VM)."""
-    times = {name: [] for name in fns}
-    names = list(fns)
-    with torch.inference_mode():
-        for fn in fns.values():
-            for _ in range(5):
-                fn()
-        for r in range(rounds):
-            for name in names[r % len(names):] + names[:r % len(names)]:
-                fn = fns[name]
-                for _ in range(calls // rounds):
-                    t0 = time.perf_counter()
-                    fn()
-                    times[name].append((time.perf_counter() - t0) * 1e3)
-    return {k: np.asarray(v) for k, v in times.items()}
 
 
 def print_ab(title: str, times: dict[str, np.ndarray], base: str) -> None:

@@ -21,11 +21,11 @@ import json
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from harness import interleaved
 from policy_builders import SETTINGS, make_rdp, shipped_fields
 
 REPO = Path(__file__).resolve().parents[1]
@@ -56,24 +56,6 @@ def raw_observations(features, n: int, seed: int = 0) -> list[dict[str, np.ndarr
             for _ in range(n)]
 
 
-def interleaved(fns: dict, calls: int, rounds: int = 8) -> dict[str, np.ndarray]:
-    """Per-call ms of each path, each round starting with the next one, after a reset and a warm-up."""
-    times = {name: [] for name in fns}
-    names = list(fns)
-    for fn in fns.values():
-        fn.reset()
-        for _ in range(20):
-            fn()
-    for r in range(rounds):
-        for name in names[r % len(names):] + names[:r % len(names)]:
-            fn = fns[name]
-            for _ in range(calls // rounds):
-                start = time.perf_counter()
-                fn()
-                times[name].append((time.perf_counter() - start) * 1e3)
-    return {k: np.asarray(v) for k, v in times.items()}
-
-
 class Cycling:
     """A path called on the next of a fixed set of observations each time; ``reset`` starts an episode."""
 
@@ -82,7 +64,7 @@ class Cycling:
 
     def reset(self):
         self.reset_fn()
-        self.call(self.obs[0])  # the init phase (K_init evaluations), once per episode: not timed
+        self.call(self.obs[0])  # the init phase (K_init evaluations), once per episode
 
     def __call__(self):
         self.i += 1
@@ -146,7 +128,9 @@ def main() -> None:
             paths = {"PyTorch: pre + select_action + post": Cycling(torch_full, policy.reset, obs),
                      "PyTorch: select_action alone": Cycling(torch_policy, policy.reset, obs),
                      "ONNX Runtime: select_action": Cycling(runner.select_action, runner.reset, obs)}
-            times = interleaved(paths, args.calls)
+            for path in paths.values():
+                path.reset()  # an episode starts: the init phase runs once, untimed
+            times = interleaved(paths, args.calls, rounds=8)
             for name, t in times.items():
                 report["rows"].append({"threads": threads, "path": name, "p50": float(np.median(t)),
                                        "p99": float(np.percentile(t, 99)), "max": float(t.max()), "calls": len(t)})
