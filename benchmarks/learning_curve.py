@@ -37,10 +37,9 @@ from pusht_quality import BIN, DP_ARGS, ENV, REPO, ensure_data
 # name -> (lerobot-train policy arguments, label). DP is LeRobot's DiffusionPolicy at the CPU size the
 # other benchmarks use (down_dims 64-128-256, DDIM-10), at its own lr and at RDP's.
 POLICIES = {
-    "rdp": (lambda variant: [f"--config_path={REPO / 'configs' / f'pusht_{variant}.json'}"],
-            "RDP (shipped config)"),
-    "dp": (lambda variant: DP_ARGS, "DP, lr 1e-4 (LeRobot's)"),
-    "dp_lr3e-4": (lambda variant: [*DP_ARGS, "--policy.optimizer_lr=3e-4"], "DP, lr 3e-4 (RDP's)"),
+    "rdp": (lambda variant: [f"--config_path={REPO / 'configs' / f'pusht_{variant}.json'}"], "RDP"),
+    "dp": (lambda variant: DP_ARGS, "DP"),
+    "dp_lr3e-4": (lambda variant: [*DP_ARGS, "--policy.optimizer_lr=3e-4"], "DP"),
 }
 LOG_TIME = re.compile(r"^\S*INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) ")
 CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
@@ -193,6 +192,17 @@ def curve(name: str, args: argparse.Namespace, out: Path, raw: bool = False) -> 
     return points
 
 
+def run_settings(run_dir: Path) -> str:
+    """What the run's training config sets that a reader of the curve needs: lr, draws, EMA."""
+    cfg = json.loads((run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
+    pol, parts = cfg["policy"], [f"lr {cfg['policy'].get('optimizer_lr', '?'):g}"]
+    if pol.get("num_noise_draws", 1) != 1:
+        parts.append(f"{pol['num_noise_draws']} noise draws")
+    if "use_ema" in pol:
+        parts.append("EMA" if pol["use_ema"] else "no EMA")
+    return f" ({', '.join(parts)}, {cfg['steps']} steps)"
+
+
 def plot(report: dict, path: Path) -> None:
     import matplotlib
 
@@ -245,9 +255,10 @@ def main() -> None:
     curves = {}
     for name in args.policies:
         if (out / name / "checkpoints").exists():
-            curves[POLICIES[name][1]] = curve(name, args, out)
+            label = POLICIES[name][1] + run_settings(out / name)
+            curves[label] = curve(name, args, out)
             if args.raw_weights and name == "rdp":
-                curves[POLICIES[name][1] + ", raw weights (no EMA)"] = curve(name, args, out, raw=True)
+                curves[label + ", raw weights (no EMA)"] = curve(name, args, out, raw=True)
     import platform
 
     report = {"variant": args.variant, "minutes_budget": args.minutes, "batch_size": args.batch_size,
