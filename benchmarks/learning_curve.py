@@ -4,6 +4,7 @@
     python benchmarks/learning_curve.py --minutes 120 --policies rdp
     python benchmarks/learning_curve.py --variant image --minutes 60
     python benchmarks/learning_curve.py --raw-weights               # also score RDP's last checkpoint without EMA
+    python benchmarks/learning_curve.py --policies rdp --rdp-arg=--policy.num_noise_draws=4
 
 Each policy is trained with `lerobot-train` on the same imported Push-T data and seed. Its number of
 steps is set from the budget and its speed on this machine (measured by a short calibration run, kept
@@ -113,7 +114,7 @@ def common_train_args(args: argparse.Namespace, data: Path) -> list[str]:
 
 def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     """Train ``name`` to its step budget, resuming from its last checkpoint if a run was stopped."""
-    policy_args = POLICIES[name][0](args.variant)
+    policy_args = POLICIES[name][0](args.variant) + (args.rdp_arg if name == "rdp" else [])
     run_dir = out / name
     plan_path = out / f"{name}_plan.json"
     if plan_path.exists():
@@ -239,6 +240,8 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[1000, 2000])
+    p.add_argument("--rdp-arg", action="append", default=[], metavar="ARG",
+                   help="an extra lerobot-train argument for RDP, e.g. --rdp-arg=--policy.num_noise_draws=4")
     p.add_argument("--raw-weights", action="store_true",
                    help="also evaluate the raw (non-EMA) weights of RDP's last checkpoint")
     p.add_argument("--no-train", action="store_true", help="only evaluate and plot what is there")
