@@ -9,9 +9,6 @@ forget the random initialisation quickly.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
-
 import torch
 from torch import Tensor, nn
 
@@ -55,20 +52,3 @@ class ParameterEMA:
             raise ValueError(f"EMA weights do not match the model: missing {missing[:5]}, unexpected {extra[:5]}.")
         self.shadow = {k: v.detach().clone() for k, v in shadow.items()}
         self.step = step
-
-    @contextmanager
-    @torch.no_grad()
-    def applied(self) -> Iterator[None]:
-        """The module holds the averaged weights inside the block and its own ones after it."""
-        if self.shadow is None:
-            yield
-            return
-        params = dict(self.module.named_parameters())
-        backup = {k: p.detach().clone() for k, p in params.items()}
-        for k, p in params.items():
-            p.copy_(self.shadow[k])
-        try:
-            yield
-        finally:
-            for k, p in params.items():
-                p.copy_(backup[k])
