@@ -8,7 +8,7 @@
 
 Each policy is trained with `lerobot-train` on the same imported Push-T data and seed. Its number of
 steps is set from the budget and its speed on this machine (measured by a short calibration run, kept
-in `calibration.json`), so the learning-rate schedule ends with the budget; `--checkpoints` evenly
+in `<policy>_calibration.json`), so the learning-rate schedule ends with the budget; `--checkpoints` evenly
 spaced checkpoints are saved. Every checkpoint is evaluated with `lerobot-eval` (`--episodes` per seed
 for each of `--eval-seeds`). Training minutes of a checkpoint come from the timestamps of
 `lerobot-train`'s own log lines.
@@ -42,7 +42,8 @@ POLICIES = {
     "dp": (lambda variant: DP_ARGS, "DP"),
     "dp_lr3e-4": (lambda variant: [*DP_ARGS, "--policy.optimizer_lr=3e-4"], "DP"),
 }
-LOG_TIME = re.compile(r"^\S*INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) ")
+# A log record: its time and text. tqdm's bar shares lines with the records, so they are found anywhere.
+LOG_RECORD = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) (.*?)(?=INFO \d{4}-|$)")
 CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
 
 
@@ -53,17 +54,18 @@ def run_logged(args: list[str], log: Path) -> None:
         subprocess.run(list(map(str, args)), check=True, env=ENV, stdout=f, stderr=subprocess.STDOUT)
 
 
+def log_records(log: Path) -> list[tuple[datetime, str]]:
+    """Every (time, text) record of a lerobot-train log, in order."""
+    return [(datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S"), m.group(2))
+            for line in log.read_text(errors="replace").replace("\r", "\n").splitlines()
+            for m in LOG_RECORD.finditer(line)]
+
+
 def log_times(log: Path) -> tuple[datetime | None, dict[int, datetime]]:
     """The first timestamp of a lerobot-train log and the time of each checkpoint it saved."""
-    start, saved = None, {}
-    stamp = None
-    for line in log.read_text(errors="replace").replace("\r", "\n").splitlines():
-        if m := LOG_TIME.match(line):
-            stamp = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S")
-            start = start or stamp
-        if (m := CHECKPOINT_LINE.search(line)) and stamp is not None:
-            saved[int(m.group(1))] = stamp
-    return start, saved
+    records = log_records(log)
+    saved = {int(m.group(1)): when for when, text in records if (m := CHECKPOINT_LINE.search(text))}
+    return (records[0][0] if records else None), saved
 
 
 def checkpoint_minutes(out: Path, name: str) -> dict[int, float]:
@@ -82,7 +84,7 @@ def checkpoint_minutes(out: Path, name: str) -> dict[int, float]:
 
 def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Namespace, out: Path) -> float:
     """Seconds per training step of this policy here, from a short run (cached)."""
-    path = out / name / "calibration.json"
+    path = out / f"{name}_calibration.json"  # beside the run: a fresh run clears its own folder
     if path.exists():
         return json.loads(path.read_text())["seconds_per_step"]
     tmp = out / f"{name}_calibration"
@@ -91,14 +93,10 @@ def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Name
     log = out / f"{name}_calibration.log"
     run_logged([BIN / "lerobot-train", *policy_args, *common_train_args(args, data), f"--steps={steps}",
                 f"--save_freq={steps}", "--log_freq=20", f"--output_dir={tmp}"], log)
-    stamps = {}
-    stamp = None
-    for line in log.read_text(errors="replace").replace("\r", "\n").splitlines():
-        if m := LOG_TIME.match(line):
-            stamp = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S")
-        if (m := re.search(r" step:(\d+) ", line)) and stamp is not None:
-            stamps[int(m.group(1))] = stamp
+    stamps = {int(m.group(1)): when for when, text in log_records(log) if (m := re.search(r"\bstep:(\d+) ", text))}
     first, last = 20, steps
+    if first not in stamps or last not in stamps:
+        raise RuntimeError(f"{log} has no log record of step {first} or {last}: did the calibration run fail?")
     seconds = (stamps[last] - stamps[first]).total_seconds() / (last - first)
     shutil.rmtree(tmp, ignore_errors=True)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -73,7 +73,9 @@ def test_export_writes_a_self_contained_folder(exported):
     assert m["horizon"] == policy.config.horizon and m["num_init_steps"] == policy.config.num_init_steps
     assert m["num_inference_steps"] == policy.config.num_inference_steps
     assert set(m["inputs"]) == set(policy.config.input_features)
-    assert m["self_check_relative_gap"] <= 1e-4
+    # Float32 rounding alone stays near 1e-7. An export that leaves the policy's image encoder in training
+    # mode (random crops in the self-check's PyTorch path) gave 8e-6 here and 6e-3 at the shipped size.
+    assert m["self_check_relative_gap"] <= 1e-6
     steps = np.load(out / "steps.npz")
     assert steps["init.time_emb"].shape[0] == policy.config.num_init_steps
     assert steps["rolling.time_emb"].shape[0] == policy.config.num_inference_steps
