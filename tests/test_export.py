@@ -149,3 +149,26 @@ def test_export_refuses_an_existing_folder(exported, tmp_path):
     proc = subprocess.run([str(BIN / "lerobot-rdp-export"), f"--policy.path={ckpt}",
                            f"--output_dir={tmp_path / 'taken'}"], capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "overwrite" in proc.stderr
+
+
+@pytest.mark.parametrize("activation", ["relu", "gelu"])
+def test_static_shape_encoder_matches_the_transformer_encoder(activation):
+    """The exported encoder is the denoiser's own, written with constant reshapes: same outputs, any batch."""
+    from lerobot_rdp.export import StaticShapeEncoder
+
+    torch.manual_seed(0)
+    layer = torch.nn.TransformerEncoderLayer(32, 4, 64, 0.0, activation=activation, batch_first=True, norm_first=True)
+    encoder = torch.nn.TransformerEncoder(layer, 3, enable_nested_tensor=False).eval()
+    x = torch.randn(5, 7, 32)
+    with torch.no_grad():
+        assert torch.allclose(StaticShapeEncoder(encoder, 7)(x), encoder(x), atol=1e-5)
+
+
+def test_step_graph_computes_no_shapes(exported):
+    """Only the batch is dynamic, and it flows through constant-shape reshapes: a Shape node would mean
+    the attention was traced through nn.MultiheadAttention again (most of the graph, and of its time)."""
+    import onnx
+
+    _, out = exported
+    ops = [n.op_type for n in onnx.load(str(out / "rolling_step.onnx")).graph.node]
+    assert "Shape" not in ops and "MatMul" in ops

@@ -89,13 +89,45 @@ class FrameEncoder(nn.Module):
         return self.encoder(dict(zip(self.keys, inputs, strict=True)))
 
 
+class StaticShapeEncoder(nn.Module):
+    """``nn.TransformerEncoder`` (pre-norm layers) for a known sequence length, its reshapes written with
+    constant sizes. ``nn.MultiheadAttention`` traces each reshape through Shape/Gather/Concat nodes,
+    which made up most of the step graph and, at one call per action, much of its time; here the batch
+    is the only free size (-1), so it stays dynamic with a constant-shape Reshape per head split."""
+
+    def __init__(self, encoder: nn.TransformerEncoder, seq_len: int) -> None:
+        super().__init__()
+        if encoder.norm is not None or not all(layer.norm_first for layer in encoder.layers):
+            raise NotImplementedError("the exporter supports the denoiser's pre-norm encoder without a final norm")
+        self.layers, self.seq_len = encoder.layers, seq_len
+
+    def attention(self, layer: nn.TransformerEncoderLayer, h: Tensor) -> Tensor:
+        attn, t = layer.self_attn, self.seq_len
+        heads, dim = attn.num_heads, attn.embed_dim
+        qkv = nn.functional.linear(h, attn.in_proj_weight, attn.in_proj_bias)
+        q, k, v = qkv.reshape(-1, t, 3, heads, dim // heads).permute(2, 0, 3, 1, 4).unbind(0)
+        weights = torch.softmax(q @ k.transpose(-1, -2) * (dim // heads) ** -0.5, dim=-1)
+        return attn.out_proj((weights @ v).transpose(1, 2).reshape(-1, dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        dim = self.layers[0].self_attn.embed_dim
+        x = x.reshape(-1, dim)  # tokens as rows: the projections become single GEMMs
+        for layer in self.layers:
+            x = x + self.attention(layer, layer.norm1(x))
+            x = x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
+        return x.reshape(-1, self.seq_len, dim)
+
+
 class RollingStep(nn.Module):
     """One network evaluation and the scheduler's update on the window: what ``RollingDiffusionModel.sweep``
-    does per step, with the step's time embedding and scales as inputs."""
+    does per step, with the step's time embedding and scales as inputs. It runs a copy of the denoiser
+    whose encoder is a ``StaticShapeEncoder``: the same weights, fewer graph nodes."""
 
     def __init__(self, policy: RollingDiffusionPolicy) -> None:
         super().__init__()
-        self.denoiser, self.scheduler = policy.model.denoiser, policy.model.scheduler
+        self.denoiser, self.scheduler = copy.deepcopy(policy.model.denoiser), policy.model.scheduler
+        c = policy.config
+        self.denoiser.encoder = StaticShapeEncoder(self.denoiser.encoder, c.n_obs_steps + c.horizon)
 
     def forward(self, window: Tensor, cond: Tensor, time_emb: Tensor, x0_from_sample: Tensor,
                 x0_from_output: Tensor, alpha_to: Tensor, prev_from_sample: Tensor, prev_from_output: Tensor,
