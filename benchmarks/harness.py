@@ -136,7 +136,7 @@ def machine_info(threads: int, device: str = "cpu") -> dict[str, str | int | flo
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor() or "unknown")
     accelerator = torch.cuda.get_device_name(device) if torch.device(device).type == "cuda" else "none"
-    return {"date": dt.datetime.now().isoformat(timespec="seconds"), "cpu": cpu, "device": device,
+    return {"date": dt.date.today().isoformat(), "cpu": cpu, "device": device,
             "accelerator": accelerator,
             "logical_cpus": os.cpu_count() or 0,
             "load_avg_1min": round(os.getloadavg()[0], 2), "torch": torch.__version__,
