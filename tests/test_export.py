@@ -172,3 +172,13 @@ def test_step_graph_computes_no_shapes(exported):
     _, out = exported
     ops = [n.op_type for n in onnx.load(str(out / "rolling_step.onnx")).graph.node]
     assert "Shape" not in ops and "MatMul" in ops
+
+
+def test_export_of_a_resizing_image_policy(tmp_path):
+    """``resize_shape`` (torchvision's antialiased resize) exports as two constant matrix products; the
+    self-check holds it to the same tolerance."""
+    ckpt = make_checkpoint(tmp_path / "ckpt", image_features(), spatial_softmax_num_keypoints=8,
+                           resize_shape=(80, 72), crop_shape=(72, 64))
+    run_cli(["lerobot-rdp-export", f"--policy.path={ckpt}", f"--output_dir={tmp_path / 'out'}"], cwd=tmp_path)
+    m = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert m["self_check_relative_gap"] <= 1e-5, m["self_check_relative_gap"]

@@ -70,6 +70,25 @@ class StaticCenterCrop(nn.Module):
         return x[..., self.top:self.top + self.height, self.left:self.left + self.width]
 
 
+class StaticResize(nn.Module):
+    """torchvision's ``Resize`` (bilinear, antialiased) on a known image size, as two matrix products.
+    That resize is linear and separable, ``Y = A X B^T``, so ``A`` and ``B`` are read off the transform
+    itself on unit images; ONNX's own Resize has no antialiasing before opset 18."""
+
+    def __init__(self, resize: nn.Module, image_hw: tuple[int, int]) -> None:
+        super().__init__()
+        h, w = image_hw
+        with torch.no_grad():  # column i of A: the resize of an image whose row i is ones
+            rows = resize(torch.eye(h, dtype=torch.float64)[:, :, None].expand(h, h, w).contiguous())[:, :, 0]
+            cols = resize(torch.eye(w, dtype=torch.float64)[:, None, :].expand(w, h, w).contiguous())[:, 0, :]
+        self.register_buffer("rows", rows.T.float().contiguous())  # (h', h)
+        self.register_buffer("cols_t", cols.float().contiguous())  # (w, w')
+        self.out_hw = (self.rows.shape[0], self.cols_t.shape[1])
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.rows @ x @ self.cols_t
+
+
 class FrameEncoder(nn.Module):
     """The policy's observation encoder over one frame, inputs in the manifest's order. A copy, so that
     swapping in the static crop leaves the policy the self-check runs untouched."""
@@ -78,12 +97,16 @@ class FrameEncoder(nn.Module):
         super().__init__()
         self.encoder, self.keys = copy.deepcopy(policy.model.obs_encoder), keys
         c = policy.config
-        if c.image_features and c.crop_shape is not None:
-            if c.resize_shape is not None:
-                raise NotImplementedError("Export of a policy with `resize_shape` is not supported yet.")
-            image_hw = tuple(next(iter(c.image_features.values())).shape[1:])
-            for rgb in self.encoder.rgb_encoder:  # eval mode crops at the centre
-                rgb.center_crop = StaticCenterCrop(image_hw, tuple(c.crop_shape))
+        if not c.image_features:
+            return
+        image_hw = tuple(next(iter(c.image_features.values())).shape[1:])
+        for rgb in self.encoder.rgb_encoder:
+            hw = image_hw
+            if rgb.resize is not None:
+                rgb.resize = StaticResize(rgb.resize, image_hw)
+                hw = rgb.resize.out_hw
+            if rgb.do_crop:  # eval mode crops at the centre
+                rgb.center_crop = StaticCenterCrop(hw, tuple(c.crop_shape))
 
     def forward(self, *inputs: Tensor) -> Tensor:
         return self.encoder(dict(zip(self.keys, inputs, strict=True)))
