@@ -51,6 +51,8 @@ class RollingRunner:
         self.eps = np.float32(m["normalization"]["eps"])
         self.rename = m.get("rename_map", {})
         self.hold = m.get("on_nonfinite_observation") == "hold"
+        self.affine = {k: self._affine(k) for k in self.keys}
+        self.affine["action"] = self._affine("action", inverse=True)
         self.rng = np.random.default_rng(seed)
         self.reset()
 
@@ -107,27 +109,35 @@ class RollingRunner:
             window = self.step.run(None, {"window": window, "cond": self.history, **inputs})[0]
         return window
 
-    def _normalise(self, key: str, x: np.ndarray) -> np.ndarray:
+    def _affine(self, key: str, inverse: bool = False) -> tuple[str, np.ndarray | None, np.ndarray | None]:
+        """A key's mode with its centre and scale, computed once, so a call does only the elementwise
+        steps, in the order of operations of LeRobot's (un)normaliser."""
         mode = self.modes.get(key, "IDENTITY")
         if mode == "MEAN_STD":
-            return ((x - self.stats[f"{key}.mean"]) / (self.stats[f"{key}.std"] + self.eps)).astype(np.float32)
+            std = self.stats[f"{key}.std"]
+            return mode, self.stats[f"{key}.mean"], std if inverse else (std + self.eps).astype(np.float32)
         if mode == "MIN_MAX":
             lo, hi = self.stats[f"{key}.min"], self.stats[f"{key}.max"]
-            denom = np.where(hi - lo == 0, self.eps, hi - lo)
-            return (2 * (x - lo) / denom - 1).astype(np.float32)
+            return mode, lo, np.where(hi - lo == 0, self.eps, hi - lo).astype(np.float32)
         if mode == "IDENTITY":
-            return x.astype(np.float32)
+            return mode, None, None
         raise ValueError(f"normalisation mode {mode!r} of '{key}' is not supported by this runtime")
 
-    def _unnormalise(self, action: np.ndarray) -> np.ndarray:
-        mode = self.modes.get("action", "IDENTITY")
+    def _normalise(self, key: str, x: np.ndarray) -> np.ndarray:
+        mode, centre, denom = self.affine[key]
         if mode == "MEAN_STD":
-            return (action * self.stats["action.std"] + self.stats["action.mean"]).astype(np.float32)
+            return (x - centre) / denom
         if mode == "MIN_MAX":
-            lo, hi = self.stats["action.min"], self.stats["action.max"]
-            denom = np.where(hi - lo == 0, self.eps, hi - lo)
-            return ((action + 1) / 2 * denom + lo).astype(np.float32)
-        return action.astype(np.float32)
+            return 2 * (x - centre) / denom - 1
+        return x
+
+    def _unnormalise(self, action: np.ndarray) -> np.ndarray:
+        mode, centre, denom = self.affine["action"]
+        if mode == "MEAN_STD":
+            return action * denom + centre
+        if mode == "MIN_MAX":
+            return (action + 1) / 2 * denom + centre
+        return action.copy()
 
     def _checked(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         missing = [k for k in self.keys if k not in obs]
