@@ -65,7 +65,7 @@ def latency_ms(checkpoint: Path) -> dict[str, float]:
 
 
 def main() -> None:
-    steps = os.environ.get("DEMO_STEPS", "5000")
+    steps = os.environ.get("DEMO_STEPS", str(json.loads(CONFIG.read_text())["steps"]))
     episodes = os.environ.get("DEMO_EPISODES", "50")
     train_dir = fresh_dir(OUT / "train")
     t0 = time.time()
