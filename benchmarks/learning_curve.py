@@ -194,7 +194,8 @@ def curve(name: str, args: argparse.Namespace, out: Path, raw: bool = False) -> 
 def run_settings(run_dir: Path) -> str:
     """What the run's training config sets that a reader of the curve needs: lr, draws, EMA."""
     cfg = json.loads((run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
-    pol, parts = cfg["policy"], [f"lr {cfg['policy'].get('optimizer_lr', '?'):g}"]
+    pol = cfg["policy"]
+    parts = [f"lr {pol.get('optimizer_lr', '?'):g}"]
     if pol.get("num_noise_draws", 1) != 1:
         parts.append(f"{pol['num_noise_draws']} noise draws")
     if "use_ema" in pol:

@@ -90,8 +90,9 @@ class StaticResize(nn.Module):
 
 
 class FrameEncoder(nn.Module):
-    """The policy's observation encoder over one frame, inputs in the manifest's order. A copy, so that
-    swapping in the static crop leaves the policy the self-check runs untouched."""
+    """The policy's observation encoder over one frame, inputs in the manifest's order. A copy: swapping in
+    the static crop, and ``torch.onnx.export`` restoring the wrapper's training mode after tracing, then
+    leave the policy that the self-check runs untouched (in eval mode, cropping at the centre)."""
 
     def __init__(self, policy: RollingDiffusionPolicy, keys: list[str]) -> None:
         super().__init__()
@@ -210,10 +211,8 @@ def export(cfg: ExportConfig) -> Path:
     try:
         feature_dim = policy.model.obs_encoder.feature_dim
         example = {k: torch.zeros(1, *c.input_features[k].shape) for k in keys}
-        # The wrappers are put in eval mode: torch.onnx.export restores a module's mode after tracing, and
-        # a wrapper left in training mode would switch the policy's own modules (random crop) with it.
         with torch.enable_grad():  # the modules' plain ops (the fused inference op does not export)
-            torch.onnx.export(FrameEncoder(policy, keys).eval(), tuple(example[k] for k in keys), str(tmp / "encoder.onnx"),
+            torch.onnx.export(FrameEncoder(policy, keys), tuple(example[k] for k in keys), str(tmp / "encoder.onnx"),
                               input_names=keys, output_names=["features"], opset_version=cfg.opset,
                               dynamic_axes={**{k: {0: "batch"} for k in keys}, "features": {0: "batch"}},
                               dynamo=False)
@@ -221,7 +220,7 @@ def export(cfg: ExportConfig) -> Path:
             step0 = {k: torch.from_numpy(v[0]) for k, v in rolling.items() if k in STEP_INPUTS}
             window = torch.zeros(1, c.horizon, policy.action_dim)
             cond = torch.zeros(1, c.n_obs_steps, feature_dim)
-            torch.onnx.export(RollingStep(policy).eval(), (window, cond, *(step0[k] for k in STEP_INPUTS[2:])),
+            torch.onnx.export(RollingStep(policy), (window, cond, *(step0[k] for k in STEP_INPUTS[2:])),
                               str(tmp / "rolling_step.onnx"), input_names=list(STEP_INPUTS), output_names=["window_out"],
                               opset_version=cfg.opset, dynamo=False,
                               dynamic_axes={"window": {0: "batch"}, "cond": {0: "batch"}, "window_out": {0: "batch"}})
