@@ -35,12 +35,21 @@ from pathlib import Path
 import numpy as np
 from pusht_quality import BIN, DP_ARGS, ENV, REPO, ensure_data
 
+
+def rdp_config(variant: str) -> Path:
+    return REPO / "configs" / f"pusht_{variant}.json"
+
+
+def rdp_lr(variant: str) -> float:
+    return json.loads(rdp_config(variant).read_text())["policy"]["optimizer_lr"]
+
+
 # name -> (lerobot-train policy arguments, label). DP is LeRobot's DiffusionPolicy at the CPU size the
-# other benchmarks use (down_dims 64-128-256, DDIM-10), at its own lr and at RDP's.
+# other benchmarks use (down_dims 64-128-256, DDIM-10), at its own lr and at the lr of RDP's recipe.
 POLICIES = {
-    "rdp": (lambda variant: [f"--config_path={REPO / 'configs' / f'pusht_{variant}.json'}"], "RDP"),
+    "rdp": (lambda variant: [f"--config_path={rdp_config(variant)}"], "RDP"),
     "dp": (lambda variant: DP_ARGS, "DP"),
-    "dp_lr3e-4": (lambda variant: [*DP_ARGS, "--policy.optimizer_lr=3e-4"], "DP"),
+    "dp_rdp_lr": (lambda variant: [*DP_ARGS, f"--policy.optimizer_lr={rdp_lr(variant):g}"], "DP"),
 }
 # A log record: its time and text. tqdm's bar shares lines with the records, so they are found anywhere.
 LOG_RECORD = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) (.*?)(?=INFO \d{4}-|$)")

@@ -151,9 +151,11 @@ def test_export_refuses_an_existing_folder(exported, tmp_path):
     assert proc.returncode != 0 and "overwrite" in proc.stderr
 
 
+@pytest.mark.parametrize("fused", [False, True])
 @pytest.mark.parametrize("activation", ["relu", "gelu"])
-def test_static_shape_encoder_matches_the_transformer_encoder(activation):
-    """The exported encoder is the denoiser's own, written with constant reshapes: same outputs, any batch."""
+def test_static_shape_encoder_matches_the_transformer_encoder(activation, fused):
+    """The exported encoder is the denoiser's own, written with constant reshapes (and, fused, with the
+    attention as one op): same outputs, any batch."""
     from lerobot_rdp.export import StaticShapeEncoder
 
     torch.manual_seed(0)
@@ -161,17 +163,46 @@ def test_static_shape_encoder_matches_the_transformer_encoder(activation):
     encoder = torch.nn.TransformerEncoder(layer, 3, enable_nested_tensor=False).eval()
     x = torch.randn(5, 7, 32)
     with torch.no_grad():
-        assert torch.allclose(StaticShapeEncoder(encoder, 7)(x), encoder(x), atol=1e-5)
+        assert torch.allclose(StaticShapeEncoder(encoder, 7, fused=fused)(x), encoder(x), atol=1e-5)
+
+
+def step_graph_ops(folder: Path) -> list[tuple[str, str]]:
+    import onnx
+
+    return [(n.domain or "ai.onnx", n.op_type) for n in onnx.load(str(folder / "rolling_step.onnx")).graph.node]
 
 
 def test_step_graph_computes_no_shapes(exported):
     """Only the batch is dynamic, and it flows through constant-shape reshapes: a Shape node would mean
-    the attention was traced through nn.MultiheadAttention again (most of the graph, and of its time)."""
-    import onnx
+    the attention was traced through nn.MultiheadAttention again (most of the graph, and of its time).
+    By default each layer's attention is one ONNX Runtime Attention kernel."""
+    ckpt, out = exported
+    ops = step_graph_ops(out)
+    assert not any(op == "Shape" for _, op in ops)
+    n_layers = RollingDiffusionPolicy.from_pretrained(ckpt).config.n_layers
+    assert ops.count(("com.microsoft", "Attention")) == n_layers
+    assert json.loads((out / "manifest.json").read_text())["attention"] == "fused"
 
-    _, out = exported
-    ops = [n.op_type for n in onnx.load(str(out / "rolling_step.onnx")).graph.node]
-    assert "Shape" not in ops and "MatMul" in ops
+
+def test_standard_attention_export_is_plain_onnx(exported, tmp_path):
+    """``--attention=standard``: only standard ONNX operators, for engines other than ONNX Runtime, and
+    the same actions."""
+    ckpt, _ = exported
+    out = tmp_path / "standard"
+    run_cli(["lerobot-rdp-export", f"--policy.path={ckpt}", f"--output_dir={out}", "--attention=standard"],
+            cwd=tmp_path)
+    ops = step_graph_ops(out)
+    assert {domain for domain, _ in ops} == {"ai.onnx"} and ("ai.onnx", "MatMul") in ops
+    assert not any(op == "Shape" for _, op in ops)
+    assert json.loads((out / "manifest.json").read_text())["self_check_relative_gap"] <= 1e-6
+
+
+def test_export_refuses_an_unknown_attention(exported, tmp_path):
+    ckpt, _ = exported
+    proc = subprocess.run([str(BIN / "lerobot-rdp-export"), f"--policy.path={ckpt}", f"--output_dir={tmp_path / 'x'}",
+                           "--attention=flash"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "--attention must be one of" in proc.stderr
+    assert not (tmp_path / "x").exists()
 
 
 def test_export_of_a_resizing_image_policy(tmp_path):

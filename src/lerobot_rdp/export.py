@@ -8,7 +8,8 @@ What it writes:
 * ``encoder.onnx``: one frame's normalised observations -> its features ``(B, F)`` (the policy caches
   features per frame, so a control step encodes only the newest one);
 * ``rolling_step.onnx``: one denoising step of the window, the denoiser plus the scheduler's DDIM update
-  (the same ``step_with`` the policy runs), fed the step's precomputed time embedding and scales;
+  (the same ``step_with`` the policy runs), fed the step's precomputed time embedding and scales; its
+  attention is ONNX Runtime's fused kernel, or standard ONNX ops with ``--attention=standard``;
 * ``steps.npz``: those inputs for every step of the init phase (``K_init``) and the rolling phase (``S``);
 * ``normalization.npz``: the checkpoint's pre/post-processor statistics;
 * ``manifest.json``: features, shapes, W, S, K_init, normalisation modes, opset, the checkpoint it came from.
@@ -38,6 +39,7 @@ FORMAT_VERSION = 1
 STEP_INPUTS = ("window", "cond", "time_emb", "x0_from_sample", "x0_from_output", "alpha_to",
                "prev_from_sample", "prev_from_output", "moving")
 COEFFICIENTS = STEP_INPUTS[3:]
+ATTENTION_KINDS = ("fused", "standard")
 
 
 @dataclass
@@ -55,6 +57,13 @@ class ExportConfig:
     opset: int = 17
     # Largest |ONNX - PyTorch| of the self-check, relative to the actions' magnitude.
     tolerance: float = 1e-4
+    # "fused": each layer's attention as ONNX Runtime's com.microsoft.Attention kernel (what the runtime
+    # runs; fewer, faster nodes). "standard": plain ONNX ops only, for other ONNX engines.
+    attention: str = "fused"
+
+    def __post_init__(self) -> None:
+        if self.attention not in ATTENTION_KINDS:
+            raise ValueError(f"--attention must be one of {ATTENTION_KINDS}, got {self.attention!r}.")
 
 
 class StaticCenterCrop(nn.Module):
@@ -113,21 +122,44 @@ class FrameEncoder(nn.Module):
         return self.encoder(dict(zip(self.keys, inputs, strict=True)))
 
 
+class FusedSelfAttention(torch.autograd.Function):
+    """Multi-head self-attention, QKV projection included, that exports as ONNX Runtime's
+    ``com.microsoft.Attention``: one kernel instead of a dozen layout nodes per layer (Split, Squeeze,
+    Transpose, Reshape), which at one step per action are a large share of a call. PyTorch runs the
+    same math."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, heads: int) -> Tensor:  # weight: (D, 3D)
+        b, t, dim = x.shape
+        q, k, v = (x @ weight + bias).split(dim, dim=-1)
+        q, k, v = (y.reshape(b, t, heads, dim // heads).transpose(1, 2) for y in (q, k, v))
+        weights = torch.softmax(q @ k.transpose(-1, -2) * (dim // heads) ** -0.5, dim=-1)
+        return (weights @ v).transpose(1, 2).reshape(b, t, dim)
+
+    @staticmethod
+    def symbolic(g, x, weight, bias, heads: int):
+        return g.op("com.microsoft::Attention", x, weight, bias, num_heads_i=heads)
+
+
 class StaticShapeEncoder(nn.Module):
     """``nn.TransformerEncoder`` (pre-norm layers) for a known sequence length, its reshapes written with
     constant sizes. ``nn.MultiheadAttention`` traces each reshape through Shape/Gather/Concat nodes,
     which made up most of the step graph and, at one call per action, much of its time; here the batch
-    is the only free size (-1), so it stays dynamic with a constant-shape Reshape per head split."""
+    is the only free size (-1), so it stays dynamic with a constant-shape Reshape per head split.
+    ``fused``: the attention as ``FusedSelfAttention``."""
 
-    def __init__(self, encoder: nn.TransformerEncoder, seq_len: int) -> None:
+    def __init__(self, encoder: nn.TransformerEncoder, seq_len: int, fused: bool = False) -> None:
         super().__init__()
         if encoder.norm is not None or not all(layer.norm_first for layer in encoder.layers):
             raise NotImplementedError("the exporter supports the denoiser's pre-norm encoder without a final norm")
-        self.layers, self.seq_len = encoder.layers, seq_len
+        self.layers, self.seq_len, self.fused = encoder.layers, seq_len, fused
 
     def attention(self, layer: nn.TransformerEncoderLayer, h: Tensor) -> Tensor:
         attn, t = layer.self_attn, self.seq_len
         heads, dim = attn.num_heads, attn.embed_dim
+        if self.fused:
+            out = FusedSelfAttention.apply(h.reshape(-1, t, dim), attn.in_proj_weight.t(), attn.in_proj_bias, heads)
+            return attn.out_proj(out.reshape(-1, dim))
         qkv = nn.functional.linear(h, attn.in_proj_weight, attn.in_proj_bias)
         q, k, v = qkv.reshape(-1, t, 3, heads, dim // heads).permute(2, 0, 3, 1, 4).unbind(0)
         weights = torch.softmax(q @ k.transpose(-1, -2) * (dim // heads) ** -0.5, dim=-1)
@@ -147,11 +179,12 @@ class RollingStep(nn.Module):
     does per step, with the step's time embedding and scales as inputs. It runs a copy of the denoiser
     whose encoder is a ``StaticShapeEncoder``: the same weights, fewer graph nodes."""
 
-    def __init__(self, policy: RollingDiffusionPolicy) -> None:
+    def __init__(self, policy: RollingDiffusionPolicy, fused_attention: bool = False) -> None:
         super().__init__()
         self.denoiser, self.scheduler = copy.deepcopy(policy.model.denoiser), policy.model.scheduler
         c = policy.config
-        self.denoiser.encoder = StaticShapeEncoder(self.denoiser.encoder, c.n_obs_steps + c.horizon)
+        self.denoiser.encoder = StaticShapeEncoder(self.denoiser.encoder, c.n_obs_steps + c.horizon,
+                                                   fused=fused_attention)
 
     def forward(self, window: Tensor, cond: Tensor, time_emb: Tensor, x0_from_sample: Tensor,
                 x0_from_output: Tensor, alpha_to: Tensor, prev_from_sample: Tensor, prev_from_output: Tensor,
@@ -220,7 +253,7 @@ def export(cfg: ExportConfig) -> Path:
             step0 = {k: torch.from_numpy(v[0]) for k, v in rolling.items() if k in STEP_INPUTS}
             window = torch.zeros(1, c.horizon, policy.action_dim)
             cond = torch.zeros(1, c.n_obs_steps, feature_dim)
-            torch.onnx.export(RollingStep(policy), (window, cond, *(step0[k] for k in STEP_INPUTS[2:])),
+            torch.onnx.export(RollingStep(policy, fused_attention=cfg.attention == "fused"), (window, cond, *(step0[k] for k in STEP_INPUTS[2:])),
                               str(tmp / "rolling_step.onnx"), input_names=list(STEP_INPUTS), output_names=["window_out"],
                               opset_version=cfg.opset, dynamo=False,
                               dynamic_axes={"window": {0: "batch"}, "cond": {0: "batch"}, "window_out": {0: "batch"}})
@@ -239,7 +272,7 @@ def export(cfg: ExportConfig) -> Path:
                        for k in keys},
             "normalization": {"modes": modes, "eps": eps}, "rename_map": rename,
             "on_nonfinite_observation": c.on_nonfinite_observation,
-            "step_inputs": list(STEP_INPUTS),
+            "step_inputs": list(STEP_INPUTS), "attention": cfg.attention,
         }
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
         gap = self_check(policy, pre, post, tmp)
