@@ -7,7 +7,8 @@
 Both paths take the same raw observations and return the action in env units, batch 1, calls
 interleaved in rounds: PyTorch is LeRobot's pre-processor, ``select_action`` and post-processor (and,
 as its own row, ``select_action`` alone on normalised inputs); the runtime is
-``lerobot_rdp_runtime.select_action`` (its normalisation included). Each at the same thread count:
+``lerobot_rdp_runtime.select_action`` (its normalisation included), on the default export (fused attention)
+and, as its own row, on ``--attention=standard`` (plain ONNX ops). Each at the same thread count:
 torch's threads (the shipped config's ``inference_threads`` left out) and ONNX Runtime's intra-op threads.
 Without ``--policy-path`` it exports a random-weight policy of the shipped config's size.
 ``--footprint`` builds a venv with only ``pip install ./runtime`` and compares its size on disk with
@@ -106,14 +107,16 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = args.policy_path or random_checkpoint(args.setting, Path(tmp) / "ckpt")
-        exported = export(ExportConfig(policy=ExportPolicyConfig(path=str(ckpt)), output_dir=Path(tmp) / "onnx"))
+        exported = {kind: export(ExportConfig(policy=ExportPolicyConfig(path=str(ckpt)), attention=kind,
+                                              output_dir=Path(tmp) / f"onnx_{kind}")) for kind in ("fused", "standard")}
         report = {"checkpoint": str(ckpt), "rows": []}
         for threads in args.threads:
             torch.set_num_threads(threads)
             policy = RollingDiffusionPolicy.from_pretrained(ckpt)
             policy.config.inference_threads = None  # every path on `threads`
             pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
-            runner = lerobot_rdp_runtime.load(exported, threads=threads, seed=0)
+            runner = lerobot_rdp_runtime.load(exported["fused"], threads=threads, seed=0)
+            standard = lerobot_rdp_runtime.load(exported["standard"], threads=threads, seed=0)
             obs = raw_observations(policy.config.input_features, 64)
             normalised = [pre({k: torch.from_numpy(v) for k, v in o.items()}) for o in obs]
 
@@ -127,7 +130,8 @@ def main() -> None:
 
             paths = {"PyTorch: pre + select_action + post": Cycling(torch_full, policy.reset, obs),
                      "PyTorch: select_action alone": Cycling(torch_policy, policy.reset, obs),
-                     "ONNX Runtime: select_action": Cycling(runner.select_action, runner.reset, obs)}
+                     "ONNX Runtime: select_action": Cycling(runner.select_action, runner.reset, obs),
+                     "ONNX Runtime, --attention=standard": Cycling(standard.select_action, standard.reset, obs)}
             for path in paths.values():
                 path.reset()  # an episode starts: the init phase runs once, untimed
             times = interleaved(paths, args.calls, rounds=8)
