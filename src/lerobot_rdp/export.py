@@ -125,8 +125,8 @@ class FrameEncoder(nn.Module):
 class FusedSelfAttention(torch.autograd.Function):
     """Multi-head self-attention, QKV projection included, that exports as ONNX Runtime's
     ``com.microsoft.Attention``: one kernel instead of a dozen layout nodes per layer (Split, Squeeze,
-    Transpose, Reshape), which at one step per action are a large share of a call. PyTorch runs the
-    same math."""
+    Transpose, Reshape); 7 % of a keypoints call at 1 thread (benchmarks/runtime_latency.py). PyTorch
+    runs the same math."""
 
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, heads: int) -> Tensor:  # weight: (D, 3D)
