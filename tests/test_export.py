@@ -197,9 +197,9 @@ def test_standard_attention_export_is_plain_onnx(exported, tmp_path):
     assert json.loads((out / "manifest.json").read_text())["self_check_relative_gap"] <= 1e-6
 
 
-def test_export_refuses_an_unknown_attention(exported, tmp_path):
-    ckpt, _ = exported
-    proc = subprocess.run([str(BIN / "lerobot-rdp-export"), f"--policy.path={ckpt}", f"--output_dir={tmp_path / 'x'}",
+def test_export_refuses_an_unknown_attention(tmp_path):
+    """Refused while the arguments are parsed, before any checkpoint is read."""
+    proc = subprocess.run([str(BIN / "lerobot-rdp-export"), f"--policy.path={tmp_path / 'ckpt'}", f"--output_dir={tmp_path / 'x'}",
                            "--attention=flash"], capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "--attention must be one of" in proc.stderr
     assert not (tmp_path / "x").exists()

@@ -122,19 +122,25 @@ class FrameEncoder(nn.Module):
         return self.encoder(dict(zip(self.keys, inputs, strict=True)))
 
 
+def self_attention(rows: Tensor, weight: Tensor, bias: Tensor, seq_len: int, heads: int, dim: int) -> Tensor:
+    """``nn.MultiheadAttention``'s self-attention before its output projection, on tokens as rows
+    ``(B * T, D)`` (``weight``: its ``in_proj_weight``), with constant sizes only."""
+    qkv = nn.functional.linear(rows, weight, bias)
+    q, k, v = qkv.reshape(-1, seq_len, 3, heads, dim // heads).permute(2, 0, 3, 1, 4).unbind(0)
+    weights = torch.softmax(q @ k.transpose(-1, -2) * (dim // heads) ** -0.5, dim=-1)
+    return (weights @ v).transpose(1, 2).reshape(-1, dim)
+
+
 class FusedSelfAttention(torch.autograd.Function):
     """Multi-head self-attention, QKV projection included, that exports as ONNX Runtime's
     ``com.microsoft.Attention``: one kernel instead of a dozen layout nodes per layer (Split, Squeeze,
     Transpose, Reshape); 7 % of a keypoints call at 1 thread (benchmarks/runtime_latency.py). PyTorch
-    runs the same math."""
+    runs ``self_attention``."""
 
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, heads: int) -> Tensor:  # weight: (D, 3D)
         b, t, dim = x.shape
-        q, k, v = (x @ weight + bias).split(dim, dim=-1)
-        q, k, v = (y.reshape(b, t, heads, dim // heads).transpose(1, 2) for y in (q, k, v))
-        weights = torch.softmax(q @ k.transpose(-1, -2) * (dim // heads) ** -0.5, dim=-1)
-        return (weights @ v).transpose(1, 2).reshape(b, t, dim)
+        return self_attention(x.reshape(-1, dim), weight.t(), bias, t, heads, dim).reshape(b, t, dim)
 
     @staticmethod
     def symbolic(g, x, weight, bias, heads: int):
@@ -160,10 +166,7 @@ class StaticShapeEncoder(nn.Module):
         if self.fused:
             out = FusedSelfAttention.apply(h.reshape(-1, t, dim), attn.in_proj_weight.t(), attn.in_proj_bias, heads)
             return attn.out_proj(out.reshape(-1, dim))
-        qkv = nn.functional.linear(h, attn.in_proj_weight, attn.in_proj_bias)
-        q, k, v = qkv.reshape(-1, t, 3, heads, dim // heads).permute(2, 0, 3, 1, 4).unbind(0)
-        weights = torch.softmax(q @ k.transpose(-1, -2) * (dim // heads) ** -0.5, dim=-1)
-        return attn.out_proj((weights @ v).transpose(1, 2).reshape(-1, dim))
+        return attn.out_proj(self_attention(h, attn.in_proj_weight, attn.in_proj_bias, t, heads, dim))
 
     def forward(self, x: Tensor) -> Tensor:
         dim = self.layers[0].self_attn.embed_dim
