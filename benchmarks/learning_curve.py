@@ -56,11 +56,11 @@ LOG_RECORD = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) (.*?)(?=INFO \d{
 CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
 
 
-def run_logged(args: list[str], log: Path) -> None:
+def run_logged(args: list[str], log: Path, env: dict[str, str] | None = None) -> None:
     print("+", " ".join(map(str, args)), f"> {log}", flush=True)
     log.parent.mkdir(parents=True, exist_ok=True)
     with log.open("w") as f:
-        subprocess.run(list(map(str, args)), check=True, env=ENV, stdout=f, stderr=subprocess.STDOUT)
+        subprocess.run(list(map(str, args)), check=True, env=env or ENV, stdout=f, stderr=subprocess.STDOUT)
 
 
 def log_records(log: Path) -> list[tuple[datetime, str]]:
@@ -91,7 +91,8 @@ def checkpoint_minutes(out: Path, name: str) -> dict[int, float]:
     return minutes
 
 
-def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Namespace, out: Path) -> float:
+def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Namespace, out: Path,
+              env: dict[str, str]) -> float:
     """Seconds per training step of this policy here, from a short run (cached)."""
     path = out / f"{name}_calibration.json"  # beside the run: a fresh run clears its own folder
     if path.exists():
@@ -101,7 +102,7 @@ def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Name
     steps = 120
     log = out / f"{name}_calibration.log"
     run_logged([BIN / "lerobot-train", *policy_args, *common_train_args(args, data), f"--steps={steps}",
-                f"--save_freq={steps}", "--log_freq=20", f"--output_dir={tmp}"], log)
+                f"--save_freq={steps}", "--log_freq=20", f"--output_dir={tmp}"], log, env)
     stamps = {int(m.group(1)): when for when, text in log_records(log) if (m := re.search(r"\bstep:(\d+) ", text))}
     first, last = 20, steps
     if first not in stamps or last not in stamps:
@@ -115,22 +116,32 @@ def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Name
 
 def common_train_args(args: argparse.Namespace, data: Path) -> list[str]:
     return [f"--dataset.repo_id=local/pusht_{args.variant}", f"--dataset.root={data}", f"--seed={args.seed}",
-            f"--batch_size={args.batch_size}", "--num_workers=1", "--wandb.enable=false",
+            f"--batch_size={args.batch_size}", f"--num_workers={args.num_workers}", "--wandb.enable=false",
             "--policy.push_to_hub=false", "--env_eval_freq=0"]
+
+
+def thread_split(name: str, args: argparse.Namespace) -> tuple[list[str], dict[str, str]]:
+    """The same torch thread count for every policy's training process: RDP's own config field, and
+    OMP_NUM_THREADS for LeRobot's DiffusionPolicy, which has none (0: torch's default for both)."""
+    if name == "rdp":
+        return [f"--policy.training_threads={args.train_threads or 'null'}"], ENV
+    return [], dict(ENV, OMP_NUM_THREADS=str(args.train_threads)) if args.train_threads else ENV
 
 
 def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     """Train ``name`` to its step budget, resuming from its last checkpoint if a run was stopped."""
-    policy_args = POLICIES[name][0](args.variant) + (args.rdp_arg if name == "rdp" else [])
+    split_args, env = thread_split(name, args)
+    policy_args = POLICIES[name][0](args.variant) + split_args + (args.rdp_arg if name == "rdp" else [])
     run_dir = out / name
     plan_path = out / f"{name}_plan.json"
     if plan_path.exists():
         plan = json.loads(plan_path.read_text())
     else:
-        seconds = calibrate(name, policy_args, data, args, out)
+        seconds = calibrate(name, policy_args, data, args, out, env)
         steps = max(args.checkpoints, int(args.minutes * 60 / seconds) // args.checkpoints * args.checkpoints)
         plan = {"minutes": args.minutes, "seconds_per_step": seconds, "steps": steps,
-                "save_freq": steps // args.checkpoints}
+                "save_freq": steps // args.checkpoints, "num_workers": args.num_workers,
+                "train_threads": args.train_threads or None}
         plan_path.write_text(json.dumps(plan, indent=2))
     done = sorted(int(p.name) for p in (run_dir / "checkpoints").glob("[0-9]*")) if run_dir.exists() else []
     if done and done[-1] >= plan["steps"]:
@@ -139,11 +150,11 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     log = out / f"{name}_train_part{part}.log"
     if done:
         cfg = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-        run_logged([BIN / "lerobot-train", f"--config_path={cfg}", "--resume=true"], log)
+        run_logged([BIN / "lerobot-train", f"--config_path={cfg}", "--resume=true"], log, env)
     else:
         shutil.rmtree(run_dir, ignore_errors=True)  # a run stopped before its first checkpoint
         run_logged([BIN / "lerobot-train", *policy_args, *common_train_args(args, data), f"--steps={plan['steps']}",
-                    f"--save_freq={plan['save_freq']}", "--log_freq=100", f"--output_dir={run_dir}"], log)
+                    f"--save_freq={plan['save_freq']}", "--log_freq=100", f"--output_dir={run_dir}"], log, env)
 
 
 def raw_weights_checkpoint(ckpt: Path, dest: Path) -> Path:
@@ -200,11 +211,14 @@ def curve(name: str, args: argparse.Namespace, out: Path, raw: bool = False) -> 
     return points
 
 
-def run_settings(run_dir: Path) -> str:
-    """What the run's training config sets that a reader of the curve needs: lr, draws, EMA."""
+def run_settings(run_dir: Path, plan_path: Path) -> str:
+    """What the run's training config sets that a reader of the curve needs: lr, draws, EMA, threads."""
     cfg = json.loads((run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
     pol = cfg["policy"]
-    parts = [f"lr {pol.get('optimizer_lr', '?'):g}"]
+    plan = json.loads(plan_path.read_text()) if plan_path.exists() else {}
+    threads = plan.get("train_threads")  # runs planned before the split was recorded: torch's default
+    parts = [f"lr {pol.get('optimizer_lr', '?'):g}",
+             f"{cfg['num_workers']} workers, {threads or 'default'} thread{'s' * (threads != 1)}"]
     if pol.get("num_noise_draws", 1) != 1:
         parts.append(f"{pol['num_noise_draws']} noise draws")
     if "use_ema" in pol:
@@ -245,6 +259,9 @@ def main() -> None:
     p.add_argument("--policies", nargs="+", choices=list(POLICIES), default=list(POLICIES))
     p.add_argument("--checkpoints", type=int, default=5, help="evenly spaced checkpoints per run")
     p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--num-workers", type=int, default=2, help="lerobot-train's data loader workers, every policy")
+    p.add_argument("--train-threads", type=int, default=1,
+                   help="torch threads of every policy's training process (0: torch's default)")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[1000, 2000])
@@ -266,7 +283,7 @@ def main() -> None:
     curves = {}
     for name in args.policies:
         if (out / name / "checkpoints").exists():
-            label = POLICIES[name][1] + run_settings(out / name)
+            label = POLICIES[name][1] + run_settings(out / name, out / f"{name}_plan.json")
             curves[label] = curve(name, args, out)
             if args.raw_weights and name == "rdp":
                 curves[label + ", raw weights (no EMA)"] = curve(name, args, out, raw=True)
@@ -280,10 +297,10 @@ def main() -> None:
     plot(report, out / "learning_curve.png")
 
     print(f"\nPush-T {args.variant}: {args.episodes} episodes x eval seeds {args.eval_seeds}")
-    print(f"{'policy':<42} {'step':>6} {'min':>6} {'avg_max_reward':>16} {'pc_success':>12}")
+    print(f"{'policy':<62} {'step':>6} {'min':>6} {'avg_max_reward':>16} {'pc_success':>12}")
     for label, points in curves.items():
         for pt in points:
-            print(f"{label:<42} {pt['step']:>6} {pt['minutes']:>6.1f} {pt['avg_max_reward']:>9.3f} ± "
+            print(f"{label:<62} {pt['step']:>6} {pt['minutes']:>6.1f} {pt['avg_max_reward']:>9.3f} ± "
                   f"{pt['avg_max_reward_std']:.3f} {pt['pc_success']:>6.1f} ± {pt['pc_success_std']:.1f}")
     print(f"\nwrote {out / 'learning_curve.json'} and {out / 'learning_curve.png'}")
 

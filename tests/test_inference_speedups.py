@@ -246,3 +246,39 @@ def test_fused_layers_fall_back_to_the_public_modules(case, monkeypatch):
             tol = 1e-6
     assert len(calls) == len(den.encoder.layers), "the public modules ran"
     torch.testing.assert_close(out, fused, rtol=tol, atol=tol)
+
+
+def _training_batch(batch_size: int = 4) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    return {
+        "observation.state": torch.rand(batch_size, 2, 2, generator=g),
+        "observation.environment_state": torch.rand(batch_size, 2, 16, generator=g),
+        "action": torch.rand(batch_size, 8, 2, generator=g) * 2 - 1,
+        "action_is_pad": torch.zeros(batch_size, 8, dtype=torch.bool),
+    }
+
+
+def test_training_threads_set_the_process_count_in_training_forward_only():
+    """``training_threads`` must hold for the backward pass too, which runs after ``forward`` returns,
+    so it stays set; an eval-mode forward and the default (None) leave torch's count alone."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        batch = _training_batch()
+        RollingDiffusionPolicy(small_config()).train().forward(batch)
+        assert torch.get_num_threads() == 2
+        policy = RollingDiffusionPolicy(small_config(training_threads=1))
+        with torch.no_grad():
+            policy.eval().forward(batch)
+        assert torch.get_num_threads() == 2
+        loss, _ = policy.train().forward(batch)
+        assert torch.get_num_threads() == 1
+        loss.backward()
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(previous)
+
+
+def test_training_threads_must_be_positive():
+    with pytest.raises(ValueError, match="training_threads"):
+        small_config(training_threads=0)

@@ -50,6 +50,12 @@ class RollingDiffusionConfig(PreTrainedConfig):
             keypoints-sized policy's ops are too small to split, and at 1 thread its calls skip the
             OpenMP hand-offs that make the tail of a multi-threaded process (benchmarks/latency.py).
             torch's count is process-wide, so torch work in other Python threads sees it during a call.
+        training_threads: torch intra-op threads of the training process, set at the first ``forward`` in
+            training mode and kept (backward and the optimizer step run after ``forward`` returns, so it
+            cannot be scoped to the call); ``None`` keeps torch's setting. On a small CPU, LeRobot's data
+            loader workers need the cores more than a keypoints-sized model step does: with 1 thread
+            here and 2 loader workers, ``lerobot-train`` runs 1.5x the steps per minute of torch's
+            default (docs/benchmarks.md).
     """
 
     # Inputs / output structure.
@@ -120,6 +126,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     # Inference safety and speed.
     on_nonfinite_observation: str = "raise"
     inference_threads: int | None = None
+    training_threads: int | None = None
 
     # Training presets.
     optimizer_lr: float = 1e-4
@@ -142,11 +149,10 @@ class RollingDiffusionConfig(PreTrainedConfig):
             )
         if self.ema_power <= 0:
             raise ValueError(f"`ema_power` must be > 0, got {self.ema_power}.")
-        if self.inference_threads is not None and self.inference_threads < 1:
-            raise ValueError(
-                f"`inference_threads` must be >= 1 (or null to keep torch's thread count), got "
-                f"{self.inference_threads}."
-            )
+        for name in ("inference_threads", "training_threads"):
+            threads = getattr(self, name)
+            if threads is not None and threads < 1:
+                raise ValueError(f"`{name}` must be >= 1 (or null to keep torch's thread count), got {threads}.")
         if self.num_inference_steps < 1:
             raise ValueError(
                 f"`num_inference_steps` (S, network evaluations per action) must be >= 1, got "

@@ -269,6 +269,9 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
                 f"'{ACTION}' has {batch[ACTION].shape[1]} steps but the window `horizon` is "
                 f"{self.config.horizon}: build the dataset with this config's `action_delta_indices`."
             )
+        threads = self.config.training_threads
+        if self.training and threads is not None and torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
         return self.model.compute_loss(batch, reduction)
 
     # ----------------------------------------------------------------------------------- checking
