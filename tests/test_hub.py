@@ -251,6 +251,10 @@ def test_model_card_renders_without_network(monkeypatch):
     assert {"mytag", "rolling_diffusion"} <= set(card.data.tags)
     assert "one network evaluation per action" in card.text and "K_init = 8 evaluations" in card.text
     assert "## Training run" not in card.text  # no TrainPipelineConfig given
+    assert "training_threads" not in card.text  # torch's default: nothing to say
+    card = RollingDiffusionPolicy(small_config(training_threads=1)).generate_model_card(
+        "lerobot/pusht", "rolling_diffusion", None, None)
+    assert "| Torch threads in training (`training_threads`) | 1 |" in card.text
 
 
 # ---------------------------------------------------------------------------- old checkpoints

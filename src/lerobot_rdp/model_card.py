@@ -130,7 +130,8 @@ lerobot-train \\
 | Weights | {% if rdp.use_ema %}exponential moving average of the training weights (power {{ rdp.ema_power }}, max decay {{ rdp.ema_max_decay }}){% else %}the training weights (no EMA){% endif %} |
 | (time, noise) draws per window in training | {{ rdp.num_noise_draws }} |
 | Learning rate (cosine with warm-up) | {{ rdp.optimizer_lr }} |
-{% if rdp.image %}| Vision backbone | {{ rdp.vision_backbone }}{% if rdp.use_group_norm %} (GroupNorm){% endif %} |
+{% if rdp.training_threads %}| Torch threads in training (`training_threads`) | {{ rdp.training_threads }} |
+{% endif %}{% if rdp.image %}| Vision backbone | {{ rdp.vision_backbone }}{% if rdp.use_group_norm %} (GroupNorm){% endif %} |
 {% endif %}{% if rdp.num_parameters %}| Parameters | {{ "{:,}".format(rdp.num_parameters) }} |
 {% endif %}
 The Push-T keypoints recipe (`configs/pusht_keypoints.json`) trains at lr 1e-3: on a 2-core CPU it
@@ -191,7 +192,7 @@ def rdp_context(policy: RollingDiffusionPolicy) -> dict[str, Any]:
     names = ("horizon", "num_inference_steps", "num_init_steps", "p_init", "prediction_type",
              "noise_schedule", "n_obs_steps", "n_action_steps", "dim_model", "n_layers", "n_heads",
              "feedforward_activation", "vision_backbone", "use_group_norm", "use_ema", "ema_power",
-             "ema_max_decay", "num_noise_draws", "optimizer_lr")
+             "ema_max_decay", "num_noise_draws", "optimizer_lr", "training_threads")
     ctx = {name: getattr(cfg, name) for name in names}
     ctx["image"] = bool(cfg.image_features)
     ctx["env_state"] = cfg.env_state_feature is not None
