@@ -5,6 +5,7 @@
     python benchmarks/learning_curve.py --variant image --minutes 60
     python benchmarks/learning_curve.py --raw-weights               # also score RDP's last checkpoint without EMA
     python benchmarks/learning_curve.py --policies rdp --rdp-arg=--policy.num_noise_draws=4
+    python benchmarks/learning_curve.py --no-train --include outputs/learning_curve/other/learning_curve.json
 
 Each policy is trained with `lerobot-train` on the same imported Push-T data and seed. Its number of
 steps is set from the budget and its speed on this machine (measured by a short calibration run, kept
@@ -218,7 +219,8 @@ def run_settings(run_dir: Path, plan_path: Path) -> str:
     plan = json.loads(plan_path.read_text()) if plan_path.exists() else {}
     threads = plan.get("train_threads")  # runs planned before the split was recorded: torch's default
     parts = [f"lr {pol.get('optimizer_lr', '?'):g}",
-             f"{cfg['num_workers']} workers, {threads or 'default'} thread{'s' * (threads != 1)}"]
+             f"{cfg['num_workers']} worker{'s' * (cfg['num_workers'] != 1)}, "
+             f"{threads or 'default'} thread{'s' * (threads != 1)}"]
     if pol.get("num_noise_draws", 1) != 1:
         parts.append(f"{pol['num_noise_draws']} noise draws")
     if "use_ema" in pol:
@@ -270,6 +272,8 @@ def main() -> None:
     p.add_argument("--raw-weights", action="store_true",
                    help="also evaluate the raw (non-EMA) weights of RDP's last checkpoint")
     p.add_argument("--no-train", action="store_true", help="only evaluate and plot what is there")
+    p.add_argument("--include", type=Path, action="append", default=[], metavar="JSON",
+                   help="also plot the curves of another run's learning_curve.json (same variant and seeds)")
     p.add_argument("--out-dir", type=Path, default=None)
     p.add_argument("--zarr", default=str(REPO.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr"))
     args = p.parse_args()
@@ -287,6 +291,13 @@ def main() -> None:
             curves[label] = curve(name, args, out)
             if args.raw_weights and name == "rdp":
                 curves[label + ", raw weights (no EMA)"] = curve(name, args, out, raw=True)
+    for path in args.include:
+        other = json.loads(path.read_text())
+        if (other["variant"], other["eval_seeds"], other["episodes"]) != (args.variant, args.eval_seeds, args.episodes):
+            raise SystemExit(f"{path} is for {other['variant']} with {other['episodes']} episodes x seeds "
+                             f"{other['eval_seeds']}: not comparable with this run's curves")
+        for label, points in other["curves"].items():
+            curves.setdefault(label, points)
     import platform
 
     report = {"variant": args.variant, "minutes_budget": args.minutes, "batch_size": args.batch_size,
