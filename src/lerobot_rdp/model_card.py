@@ -134,9 +134,10 @@ lerobot-train \\
 {% endif %}{% if rdp.image %}| Vision backbone | {{ rdp.vision_backbone }}{% if rdp.use_group_norm %} (GroupNorm){% endif %} |
 {% endif %}{% if rdp.num_parameters %}| Parameters | {{ "{:,}".format(rdp.num_parameters) }} |
 {% endif %}
-The Push-T keypoints recipe (`configs/pusht_keypoints.json`) trains at lr 1e-3: on a 2-core CPU it
-learned faster per training minute than 3e-4 (0.757 avg_max_reward after 55 minutes against 0.698 after
-60; `docs/usage.md` says what each setting changes from Diffusion Policy's recipe, and why).
+The Push-T keypoints recipe (`configs/pusht_keypoints.json`) trains at lr 1e-3, on 1 torch thread with 2
+data loader workers: on a 2-core CPU lr 1e-3 learned faster per training minute than 3e-4, and the
+thread split runs 1.6x the steps per minute of torch's default (0.815 avg_max_reward and 22 % success
+after 40 minutes). `docs/usage.md` says what each setting changes from Diffusion Policy's recipe, and why.
 
 `S` and `K_init` can be changed after training without retraining:
 `policy.set_inference_steps(S, K_init)` or `--policy.num_inference_steps=...` at evaluation time.
