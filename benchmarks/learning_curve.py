@@ -141,8 +141,8 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
         seconds = calibrate(name, policy_args, data, args, out, env)
         steps = max(args.checkpoints, int(args.minutes * 60 / seconds) // args.checkpoints * args.checkpoints)
         plan = {"minutes": args.minutes, "seconds_per_step": seconds, "steps": steps,
-                "save_freq": steps // args.checkpoints, "num_workers": args.num_workers,
-                "train_threads": args.train_threads or None}
+                "save_freq": steps // args.checkpoints,
+                "train_threads": args.train_threads or None}  # DP's OMP_NUM_THREADS is in no train config
         plan_path.write_text(json.dumps(plan, indent=2))
     done = sorted(int(p.name) for p in (run_dir / "checkpoints").glob("[0-9]*")) if run_dir.exists() else []
     if done and done[-1] >= plan["steps"]:

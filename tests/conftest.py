@@ -63,6 +63,17 @@ def keypoint_obs(batch_size: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
     }
 
 
+def training_batch(batch_size: int = 4, seed: int = 0) -> dict[str, torch.Tensor]:
+    """A keypoints training batch for ``small_config``: 2 observation frames, a window of 8 actions."""
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "observation.state": torch.rand(batch_size, 2, 2, generator=g),
+        "observation.environment_state": torch.rand(batch_size, 2, 16, generator=g),
+        "action": torch.rand(batch_size, 8, 2, generator=g) * 2 - 1,
+        "action_is_pad": torch.zeros(batch_size, 8, dtype=torch.bool),
+    }
+
+
 @pytest.fixture(scope="session")
 def synthetic_dataset(tmp_path_factory) -> Path:
     """A 4-episode Push-T-shaped image + state dataset, written with LeRobotDataset.create."""

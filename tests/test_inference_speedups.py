@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import image_features, keypoint_obs, small_config
+from conftest import image_features, keypoint_obs, small_config, training_batch
 
 from lerobot_rdp import RollingDiffusionPolicy
 
@@ -248,23 +248,13 @@ def test_fused_layers_fall_back_to_the_public_modules(case, monkeypatch):
     torch.testing.assert_close(out, fused, rtol=tol, atol=tol)
 
 
-def _training_batch(batch_size: int = 4) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(0)
-    return {
-        "observation.state": torch.rand(batch_size, 2, 2, generator=g),
-        "observation.environment_state": torch.rand(batch_size, 2, 16, generator=g),
-        "action": torch.rand(batch_size, 8, 2, generator=g) * 2 - 1,
-        "action_is_pad": torch.zeros(batch_size, 8, dtype=torch.bool),
-    }
-
-
 def test_training_threads_set_the_process_count_in_training_forward_only():
     """``training_threads`` must hold for the backward pass too, which runs after ``forward`` returns,
     so it stays set; an eval-mode forward and the default (None) leave torch's count alone."""
     previous = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        batch = _training_batch()
+        batch = training_batch()
         RollingDiffusionPolicy(small_config()).train().forward(batch)
         assert torch.get_num_threads() == 2
         policy = RollingDiffusionPolicy(small_config(training_threads=1))

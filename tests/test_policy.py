@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import image_features, keypoint_obs, small_config
+from conftest import image_features, keypoint_obs, small_config, training_batch
 from torch import nn
 
 from lerobot_rdp import RollingDiffusionPolicy
@@ -117,13 +117,7 @@ def test_save_load_round_trip_is_bit_exact(tmp_path):
 def test_loss_falls_when_overfitting_one_batch():
     torch.manual_seed(0)
     policy = RollingDiffusionPolicy(small_config()).train()
-    g = torch.Generator().manual_seed(0)
-    batch = {
-        "observation.state": torch.rand(16, 2, 2, generator=g),
-        "observation.environment_state": torch.rand(16, 2, 16, generator=g),
-        "action": torch.rand(16, 8, 2, generator=g) * 2 - 1,
-        "action_is_pad": torch.zeros(16, 8, dtype=torch.bool),
-    }
+    batch = training_batch(16)
     opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
     losses = []
     for _ in range(200):

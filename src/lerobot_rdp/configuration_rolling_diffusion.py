@@ -54,7 +54,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
             training mode and kept (backward and the optimizer step run after ``forward`` returns, so it
             cannot be scoped to the call); ``None`` keeps torch's setting. On a small CPU, LeRobot's data
             loader workers need the cores more than a keypoints-sized model step does: with 1 thread
-            here and 2 loader workers, ``lerobot-train`` runs 1.5x the steps per minute of torch's
+            here and 2 loader workers, ``lerobot-train`` runs 1.6x the steps per minute of torch's
             default (docs/benchmarks.md).
     """
 
