@@ -100,12 +100,14 @@ def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Name
         return json.loads(path.read_text())["seconds_per_step"]
     tmp = out / f"{name}_calibration"
     shutil.rmtree(tmp, ignore_errors=True)
-    steps = 120
+    # Steps 100-400: the first hundred run faster than the steady pace (measured 0.17 against 0.21 s/step
+    # over the next 400), and a plan made from them overshot its budget by a sixth.
+    steps = 400
     log = out / f"{name}_calibration.log"
     run_logged([BIN / "lerobot-train", *policy_args, *common_train_args(args, data), f"--steps={steps}",
-                f"--save_freq={steps}", "--log_freq=20", f"--output_dir={tmp}"], log, env)
+                f"--save_freq={steps}", "--log_freq=50", f"--output_dir={tmp}"], log, env)
     stamps = {int(m.group(1)): when for when, text in log_records(log) if (m := re.search(r"\bstep:(\d+) ", text))}
-    first, last = 20, steps
+    first, last = 100, steps
     if first not in stamps or last not in stamps:
         raise RuntimeError(f"{log} has no log record of step {first} or {last}: did the calibration run fail?")
     seconds = (stamps[last] - stamps[first]).total_seconds() / (last - first)
