@@ -100,8 +100,8 @@ def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Name
         return json.loads(path.read_text())["seconds_per_step"]
     tmp = out / f"{name}_calibration"
     shutil.rmtree(tmp, ignore_errors=True)
-    # Steps 100-400: the first hundred run faster than the steady pace (measured 0.17 against 0.21 s/step
-    # over the next 400), and a plan made from them overshot its budget by a sixth.
+    # Steps 100-400: past the loader's start-up, and 300 steps rather than 100, so one slow stretch
+    # of a shared machine moves the plan of a run of hours less.
     steps = 400
     log = out / f"{name}_calibration.log"
     run_logged([BIN / "lerobot-train", *policy_args, *common_train_args(args, data), f"--steps={steps}",
