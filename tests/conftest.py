@@ -63,6 +63,13 @@ def keypoint_obs(batch_size: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
     }
 
 
+@pytest.fixture(autouse=True)
+def _denormals_as_torch_starts():
+    """A training forward turns on flushing subnormals for the process; each test starts without it."""
+    yield
+    torch.set_flush_denormal(False)
+
+
 def training_batch(batch_size: int = 4, seed: int = 0) -> dict[str, torch.Tensor]:
     """A keypoints training batch for ``small_config``: 2 observation frames, a window of 8 actions."""
     g = torch.Generator().manual_seed(seed)

@@ -56,6 +56,14 @@ class RollingDiffusionConfig(PreTrainedConfig):
             loader workers need the cores more than a keypoints-sized model step does: with 1 thread
             here and 2 loader workers, ``lerobot-train`` runs 1.6x the steps per minute of torch's
             default (docs/benchmarks.md).
+        flush_denormal: flush subnormal floats (below 1.2e-38) to zero in the training process, set at
+            the first ``forward`` in training mode and kept, as ``training_threads`` is. Some weights and
+            Adam moments of units that stop learning decay into the subnormal range, where each x86
+            floating-point operation on them takes a slow microcode path: at 16,600 steps of the keypoints
+            recipe a forward and backward cost 2.6x their CPU time with it off (240 against 91 ms), and the
+            steps slowed in proportion as training went on. The CPU flag is per thread: it covers the
+            calling thread and the threads started after it, so all the compute at ``training_threads: 1``,
+            and the main thread's share on more. Inference is left as it is.
     """
 
     # Inputs / output structure.
@@ -127,6 +135,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     on_nonfinite_observation: str = "raise"
     inference_threads: int | None = None
     training_threads: int | None = None
+    flush_denormal: bool = True
 
     # Training presets.
     optimizer_lr: float = 1e-4

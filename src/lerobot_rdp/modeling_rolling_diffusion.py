@@ -269,10 +269,18 @@ class RollingDiffusionPolicy(PreTrainedPolicy):
                 f"'{ACTION}' has {batch[ACTION].shape[1]} steps but the window `horizon` is "
                 f"{self.config.horizon}: build the dataset with this config's `action_delta_indices`."
             )
-        threads = self.config.training_threads
-        if self.training and threads is not None and torch.get_num_threads() != threads:
-            torch.set_num_threads(threads)
+        if self.training:
+            self._configure_training_process()
         return self.model.compute_loss(batch, reduction)
+
+    def _configure_training_process(self) -> None:
+        """Process-wide settings for training; kept after ``forward``, since backward and the optimizer
+        step run after it returns."""
+        if self.config.flush_denormal:  # first: pool threads started by a new thread count inherit it
+            torch.set_flush_denormal(True)  # this thread and those it starts later; a no-op off x86
+        threads = self.config.training_threads
+        if threads is not None and torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
 
     # ----------------------------------------------------------------------------------- checking
     def _batch_size(self, batch: dict[str, Tensor]) -> int:
