@@ -60,10 +60,10 @@ class RollingDiffusionConfig(PreTrainedConfig):
             the first ``forward`` in training mode and kept, as ``training_threads`` is. Some weights and
             Adam moments of units that stop learning decay into the subnormal range, where each x86
             floating-point operation on them takes a slow microcode path: at 16,600 steps of the keypoints
-            recipe a forward and backward cost 2.6x their CPU time with it off (240 against 91 ms), and the
-            steps slowed in proportion as training went on. The CPU flag is per thread: it covers the
-            calling thread and the threads started after it, so all the compute at ``training_threads: 1``,
-            and the main thread's share on more. Inference is left as it is.
+            recipe a forward and backward cost more than twice their CPU time with it off, and the steps
+            slowed as training went on (benchmarks/subnormal_step.py). The CPU flag is per thread: it
+            covers the calling thread and the threads started after it, so all the compute at
+            ``training_threads: 1``, and the main thread's share on more. Inference is left as it is.
     """
 
     # Inputs / output structure.
