@@ -137,7 +137,9 @@ lerobot-train \\
 The Push-T keypoints recipe (`configs/pusht_keypoints.json`) trains at lr 1e-3, on 1 torch thread with 2
 data loader workers: on a 2-core CPU lr 1e-3 learned faster per training minute than 3e-4, and the
 thread split runs 1.6x the steps per minute of torch's default (0.815 avg_max_reward and 22 % success
-after 40 minutes). `docs/usage.md` says what each setting changes from Diffusion Policy's recipe, and why.
+after 40 minutes). Training flushes subnormal floats to zero (`flush_denormal`): weights and Adam moments
+that decay below 1.2e-38 had made each step more than twice as slow by 16,600 steps on an x86 CPU.
+`docs/usage.md` says what each setting changes from Diffusion Policy's recipe, and why.
 
 `S` and `K_init` can be changed after training without retraining:
 `policy.set_inference_steps(S, K_init)` or `--policy.num_inference_steps=...` at evaluation time.
