@@ -24,15 +24,10 @@ FILES = {"raw weights": "pretrained_model/training_weights.safetensors",
          "Adam moments": "training_state/optimizer_state.safetensors"}
 
 
-def subnormal_count(path: Path) -> tuple[int, int]:
+def subnormal_count(path: Path) -> int:
     tiny = torch.finfo(torch.float32).tiny
-    total = subnormal = 0
-    for value in load_file(str(path)).values():
-        if value.is_floating_point():
-            v = value.float()
-            total += v.numel()
-            subnormal += int(((v != 0) & (v.abs() < tiny)).sum())
-    return subnormal, total
+    return sum(int(((v != 0) & (v.abs() < tiny)).sum())
+               for v in (t.float() for t in load_file(str(path)).values() if t.is_floating_point()))
 
 
 def step_cpu_ms(checkpoint: Path, repeats: int) -> dict[bool, float]:
@@ -74,7 +69,7 @@ def main() -> None:
         if not (ckpt / FILES["raw weights"]).is_file():
             raise FileNotFoundError(f"{ckpt / FILES['raw weights']} not found: pass a lerobot-train checkpoint "
                                     f"folder (<run>/checkpoints/<step>) of an EMA run.")
-        counts = {name: subnormal_count(ckpt / f)[0] for name, f in FILES.items() if (ckpt / f).is_file()}
+        counts = {name: subnormal_count(ckpt / f) for name, f in FILES.items() if (ckpt / f).is_file()}
         ms = step_cpu_ms(ckpt, args.repeats)
         print(f"{ckpt.name:<28} {counts['raw weights']:>15,} {counts['EMA weights']:>6,} "
               f"{counts.get('Adam moments', 0):>7,} {ms[False]:>17.1f} {ms[True]:>7.1f} {ms[False] / ms[True]:>8.2f}x")

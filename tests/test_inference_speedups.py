@@ -280,18 +280,15 @@ def flushes_denormals() -> bool:
 
 
 def test_flush_denormal_is_set_by_a_training_forward_only():
-    """Subnormal weights and Adam moments made the recipe's steps 2.6x slower by 16,600 steps; a training
-    forward turns flushing on for the process (it must outlast backward), eval and ``False`` do not."""
-    torch.set_flush_denormal(False)
-    try:
-        batch = training_batch()
-        with torch.no_grad():
-            RollingDiffusionPolicy(small_config()).eval().forward(batch)
-        assert not flushes_denormals()
-        RollingDiffusionPolicy(small_config(flush_denormal=False)).train().forward(batch)
-        assert not flushes_denormals()
-        loss, _ = RollingDiffusionPolicy(small_config()).train().forward(batch)
-        loss.backward()
-        assert flushes_denormals() or not torch.set_flush_denormal(True), "flushing is on after a training step"
-    finally:
-        torch.set_flush_denormal(False)
+    """Subnormal weights and Adam moments made the recipe's steps more than twice as slow by 16,600 steps;
+    a training forward turns flushing on for the process (it must outlast backward), eval and ``False`` do
+    not. Each test starts with flushing off (conftest)."""
+    batch = training_batch()
+    with torch.no_grad():
+        RollingDiffusionPolicy(small_config()).eval().forward(batch)
+    assert not flushes_denormals()
+    RollingDiffusionPolicy(small_config(flush_denormal=False)).train().forward(batch)
+    assert not flushes_denormals()
+    loss, _ = RollingDiffusionPolicy(small_config()).train().forward(batch)
+    loss.backward()
+    assert flushes_denormals() or not torch.set_flush_denormal(True), "flushing is on after a training step"
