@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 from pusht_quality import BIN, DP_ARGS, ENV, REPO, ensure_data
+from train_log import log_records, measure_seconds_per_step
 
 
 def rdp_config(variant: str) -> Path:
@@ -52,8 +53,6 @@ POLICIES = {
     "dp": (lambda variant: DP_ARGS, "DP"),
     "dp_rdp_lr": (lambda variant: [*DP_ARGS, f"--policy.optimizer_lr={rdp_lr(variant):g}"], "DP"),
 }
-# A log record: its time and text. tqdm's bar shares lines with the records, so they are found anywhere.
-LOG_RECORD = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) (.*?)(?=INFO \d{4}-|$)")
 CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
 
 
@@ -62,13 +61,6 @@ def run_logged(args: list[str], log: Path, env: dict[str, str] | None = None) ->
     log.parent.mkdir(parents=True, exist_ok=True)
     with log.open("w") as f:
         subprocess.run(list(map(str, args)), check=True, env=env or ENV, stdout=f, stderr=subprocess.STDOUT)
-
-
-def log_records(log: Path) -> list[tuple[datetime, str]]:
-    """Every (time, text) record of a lerobot-train log, in order."""
-    return [(datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S"), m.group(2))
-            for line in log.read_text(errors="replace").replace("\r", "\n").splitlines()
-            for m in LOG_RECORD.finditer(line)]
 
 
 def log_times(log: Path) -> tuple[datetime | None, dict[int, datetime]]:
@@ -98,20 +90,9 @@ def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Name
     path = out / f"{name}_calibration.json"  # beside the run: a fresh run clears its own folder
     if path.exists():
         return json.loads(path.read_text())["seconds_per_step"]
-    tmp = out / f"{name}_calibration"
-    shutil.rmtree(tmp, ignore_errors=True)
-    # Steps 100-400: past the loader's start-up, and 300 steps rather than 100, so one slow stretch
-    # of a shared machine moves the plan of a run of hours less.
-    steps = 400
-    log = out / f"{name}_calibration.log"
-    run_logged([BIN / "lerobot-train", *policy_args, *common_train_args(args, data), f"--steps={steps}",
-                f"--save_freq={steps}", "--log_freq=50", f"--output_dir={tmp}"], log, env)
-    stamps = {int(m.group(1)): when for when, text in log_records(log) if (m := re.search(r"\bstep:(\d+) ", text))}
-    first, last = 100, steps
-    if first not in stamps or last not in stamps:
-        raise RuntimeError(f"{log} has no log record of step {first} or {last}: did the calibration run fail?")
-    seconds = (stamps[last] - stamps[first]).total_seconds() / (last - first)
-    shutil.rmtree(tmp, ignore_errors=True)
+    first, last = 100, 400
+    seconds = measure_seconds_per_step([*policy_args, *common_train_args(args, data)], out / f"{name}_calibration",
+                                       out / f"{name}_calibration.log", env, steps=last, first=first)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"seconds_per_step": seconds, "measured_steps": [first, last]}, indent=2))
     return seconds

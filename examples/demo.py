@@ -4,7 +4,13 @@ lerobot-eval on gym-pusht, and print the score and the per-step latency.
     make demo                               # the shared zarr, ../shared/data/pusht/...
     PUSHT_ZARR=/path/to/pusht_cchi_v7_replay.zarr make demo
     DEMO_DATASET=lerobot/pusht_keypoints make demo   # from the Hugging Face Hub instead (needs internet)
-    DEMO_STEPS=500 DEMO_EPISODES=10 make demo        # a quicker, weaker run
+    DEMO_MINUTES=10 make demo                       # a shorter training budget (default 35 minutes)
+    DEMO_STEPS=500 DEMO_EPISODES=10 make demo        # a fixed number of steps, no pace measurement
+
+The training budget is wall-clock: a short run measures this machine's seconds per step first, and the
+demo trains as many steps as fit in DEMO_MINUTES, up to the config's `steps`, so that the learning-rate
+schedule ends with the budget on a slow machine as on a fast one. It then evaluates the checkpoint on
+DEMO_SEEDS (default 1000 2000) x DEMO_EPISODES (default 50) gym-pusht episodes.
 
 Everything goes under outputs/demo/. A finished import is reused; a finished training run is not
 overwritten (the run gets a new folder).
@@ -27,12 +33,16 @@ OUT = REPO / "outputs" / "demo"
 CONFIG = REPO / "configs" / "pusht_keypoints.json"
 
 
-def run(args: list[str]) -> None:
-    print("+", " ".join(args), flush=True)
+def demo_env() -> dict[str, str]:
     env = dict(os.environ, WANDB_MODE="disabled")
     if "DEMO_DATASET" not in os.environ:
         env["HF_HUB_OFFLINE"] = "1"
-    subprocess.run(args, check=True, env=env)
+    return env
+
+
+def run(args: list[str]) -> None:
+    print("+", " ".join(args), flush=True)
+    subprocess.run(args, check=True, env=demo_env())
 
 
 def dataset_args() -> list[str]:
@@ -64,30 +74,64 @@ def latency_ms(checkpoint: Path) -> dict[str, float]:
     return {"p50": float(np.median(times)), "p99": float(np.percentile(times, 99))}
 
 
+def planned_steps(train_dir: Path) -> tuple[int, float | None]:
+    """DEMO_STEPS if set; otherwise as many steps as fit in DEMO_MINUTES here, up to the config's."""
+    if steps := os.environ.get("DEMO_STEPS"):
+        return int(steps), None
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from train_log import measure_seconds_per_step
+
+    minutes = float(os.environ.get("DEMO_MINUTES", "35"))
+    if not minutes > 0:
+        raise SystemExit(f"DEMO_MINUTES must be a positive number of minutes, not {minutes}")
+    seconds = measure_seconds_per_step([f"--config_path={CONFIG}", *dataset_args()],
+                                       train_dir.with_name(train_dir.name + "_pace"),
+                                       train_dir.with_name(train_dir.name + "_pace.log"), demo_env())
+    cap = int(json.loads(CONFIG.read_text())["steps"])
+    steps = min(cap, max(100, int(minutes * 60 / seconds) // 100 * 100))
+    print(f"{seconds:.3f} s per step here: {steps} steps fit in {minutes:g} minutes (config: {cap})", flush=True)
+    return steps, seconds
+
+
+def evaluate(checkpoint: Path, eval_root: Path, seeds: list[int], episodes: int) -> dict:
+    """lerobot-eval on each seed; the scores' mean and the per-seed ones."""
+    per_seed = []
+    for seed in seeds:
+        out = eval_root / f"seed{seed}"
+        run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=pusht",
+             "--env.obs_type=environment_state_agent_pos", f"--eval.n_episodes={episodes}", "--eval.batch_size=10",
+             "--eval.use_async_envs=false", "--policy.device=cpu", f"--seed={seed}", f"--output_dir={out}"])
+        per_seed.append(json.loads((out / "eval_info.json").read_text())["overall"])
+    return {"n_episodes": sum(o["n_episodes"] for o in per_seed),
+            "avg_max_reward": round(float(np.mean([o["avg_max_reward"] for o in per_seed])), 3),
+            "pc_success": round(float(np.mean([o["pc_success"] for o in per_seed])), 1),
+            "per_seed": {s: (round(o["avg_max_reward"], 3), o["pc_success"]) for s, o in zip(seeds, per_seed, strict=True)}}
+
+
 def main() -> None:
-    steps = os.environ.get("DEMO_STEPS", str(json.loads(CONFIG.read_text())["steps"]))
-    episodes = os.environ.get("DEMO_EPISODES", "50")
+    episodes = int(os.environ.get("DEMO_EPISODES", "50"))
+    seeds = [int(s) for s in os.environ.get("DEMO_SEEDS", "1000 2000").split()]
+    if episodes < 1 or not seeds:
+        raise SystemExit("DEMO_EPISODES must be at least 1 and DEMO_SEEDS must name at least one seed")
     train_dir = fresh_dir(OUT / "train")
+    t_start = time.time()
+    steps, seconds_per_step = planned_steps(train_dir)
     t0 = time.time()
     run([str(BIN / "lerobot-train"), f"--config_path={CONFIG}", *dataset_args(), f"--steps={steps}",
          f"--save_freq={steps}", f"--output_dir={train_dir}"])
     train_min = (time.time() - t0) / 60
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
-    eval_dir = train_dir / "eval"
-    run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=pusht",
-         "--env.obs_type=environment_state_agent_pos", f"--eval.n_episodes={episodes}", "--eval.batch_size=10",
-         "--eval.use_async_envs=false", "--policy.device=cpu", f"--output_dir={eval_dir}"])
-    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+    scores = evaluate(checkpoint, train_dir / "eval", seeds, episodes)
     lat = latency_ms(checkpoint)
     summary = {
-        "steps": int(steps),
+        "steps": steps,
+        "seconds_per_step_measured": None if seconds_per_step is None else round(seconds_per_step, 3),
         "train_minutes": round(train_min, 1),
-        "n_episodes": overall["n_episodes"],
-        "avg_max_reward": round(overall["avg_max_reward"], 3),
-        "pc_success": overall["pc_success"],
+        **scores,
         "select_action_ms_p50": round(lat["p50"], 3),
         "select_action_ms_p99": round(lat["p99"], 3),
         "checkpoint": str(checkpoint),
+        "total_minutes": round((time.time() - t_start) / 60, 1),
     }
     (train_dir / "demo_summary.json").write_text(json.dumps(summary, indent=2))
     print("\n=== RDP on Push-T keypoints ===")

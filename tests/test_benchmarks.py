@@ -4,6 +4,7 @@ evaluation per action for RDP in steady state, K_init on the first call, counted
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -35,3 +36,24 @@ def test_latency_benchmark_refuses_a_missing_device(tmp_path):
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
     assert run.returncode == 2 and "torch sees no such CUDA device" in run.stderr
     assert not any(tmp_path.iterdir())  # nothing written
+
+
+
+def test_training_pace_is_read_from_lerobot_train_log(tmp_path):
+    """The pace that sizes the demo's and the learning curve's runs comes from a real lerobot-train log."""
+    from train_log import STEP_RECORD, log_records, measure_seconds_per_step  # benchmarks/, on sys.path
+
+    from lerobot_rdp.data.synthetic import make_synthetic_pusht
+
+    root = tmp_path / "data"
+    make_synthetic_pusht(root, num_episodes=2, episode_length=20, image=False, keypoints=True)
+    log = tmp_path / "pace.log"
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled")
+    seconds = measure_seconds_per_step(
+        [f"--config_path={REPO / 'configs' / 'pusht_keypoints.json'}", f"--dataset.root={root}", "--num_workers=0",
+         "--batch_size=4", "--policy.dim_model=32", "--policy.n_layers=1"],
+        tmp_path / "run", log, env, steps=8, first=4)
+    assert 0 < seconds <= 60
+    assert not (tmp_path / "run").exists()  # the measuring run is not kept
+    logged = [int(m.group(1)) for _, text in log_records(log) if (m := STEP_RECORD.search(text))]
+    assert logged == [4, 8]
