@@ -2,6 +2,7 @@
 
     python benchmarks/learning_curve.py                             # keypoints, 60 min each policy
     python benchmarks/learning_curve.py --minutes 120 --policies rdp
+    python benchmarks/learning_curve.py --steps 24921 --checkpoints 3 --policies rdp   # a fixed step count
     python benchmarks/learning_curve.py --variant image --minutes 60
     python benchmarks/learning_curve.py --raw-weights               # also score RDP's last checkpoint without EMA
     python benchmarks/learning_curve.py --policies rdp --rdp-arg=--policy.num_noise_draws=4
@@ -9,10 +10,10 @@
 
 Each policy is trained with `lerobot-train` on the same imported Push-T data and seed. Its number of
 steps is set from the budget and its speed on this machine (measured by a short calibration run, kept
-in `<policy>_calibration.json`), so the learning-rate schedule ends with the budget; `--checkpoints` evenly
-spaced checkpoints are saved. Every checkpoint is evaluated with `lerobot-eval` (`--episodes` per seed
-for each of `--eval-seeds`). Training minutes of a checkpoint come from the timestamps of
-`lerobot-train`'s own log lines.
+in `<policy>_calibration.json`), so the learning-rate schedule ends with the budget, or by `--steps`.
+`--checkpoints` evenly spaced checkpoints are saved. Every checkpoint is evaluated with `lerobot-eval`
+(`--episodes` per seed for each of `--eval-seeds`). Training minutes of a checkpoint come from the
+timestamps of `lerobot-train`'s own log lines.
 
 It resumes: run the same command again after a stop and a policy whose training did not finish goes on
 from its last checkpoint (`--resume=true`); evaluations already made are reused. Writes
@@ -120,10 +121,18 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     plan_path = out / f"{name}_plan.json"
     if plan_path.exists():
         plan = json.loads(plan_path.read_text())
+        asked = {"steps": args.steps} if args.steps else {"minutes": args.minutes}
+        if any(plan.get(k) != v for k, v in asked.items()):
+            planned = f"{plan['steps']} steps" + (f" ({plan['minutes']:g} minutes)" if plan.get("minutes") else "")
+            raise SystemExit(f"{out} holds a {name} run planned for {planned}, not {asked}: pass another "
+                             "--out-dir, or the same budget to resume it")
     else:
-        seconds = calibrate(name, policy_args, data, args, out, env)
-        steps = max(args.checkpoints, int(args.minutes * 60 / seconds) // args.checkpoints * args.checkpoints)
-        plan = {"minutes": args.minutes, "seconds_per_step": seconds, "steps": steps,
+        if args.steps:  # a fixed step count: no calibration, the minutes are what the run takes
+            seconds, steps = None, args.steps
+        else:
+            seconds = calibrate(name, policy_args, data, args, out, env)
+            steps = max(args.checkpoints, int(args.minutes * 60 / seconds) // args.checkpoints * args.checkpoints)
+        plan = {"minutes": None if args.steps else args.minutes, "seconds_per_step": seconds, "steps": steps,
                 "save_freq": steps // args.checkpoints,
                 "train_threads": args.train_threads or None}  # DP's OMP_NUM_THREADS is in no train config
         plan_path.write_text(json.dumps(plan, indent=2))
@@ -242,6 +251,8 @@ def main() -> None:
     p.add_argument("--variant", choices=["keypoints", "image"], default="keypoints")
     p.add_argument("--minutes", type=float, default=60.0, help="training budget of each policy")
     p.add_argument("--policies", nargs="+", choices=list(POLICIES), default=list(POLICIES))
+    p.add_argument("--steps", type=int, default=None,
+                   help="train this many steps instead of sizing the run to --minutes (a multiple of --checkpoints)")
     p.add_argument("--checkpoints", type=int, default=5, help="evenly spaced checkpoints per run")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--num-workers", type=int, default=2, help="lerobot-train's data loader workers, every policy")
@@ -260,6 +271,8 @@ def main() -> None:
     p.add_argument("--out-dir", type=Path, default=None)
     p.add_argument("--zarr", default=str(REPO.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr"))
     args = p.parse_args()
+    if args.steps is not None and (args.steps < args.checkpoints or args.steps % args.checkpoints):
+        p.error(f"--steps {args.steps} must be a positive multiple of --checkpoints {args.checkpoints}")
 
     out = args.out_dir or REPO / "outputs" / "learning_curve" / args.variant
     out.mkdir(parents=True, exist_ok=True)
@@ -283,7 +296,8 @@ def main() -> None:
             curves.setdefault(label, points)
     import platform
 
-    report = {"variant": args.variant, "minutes_budget": args.minutes, "batch_size": args.batch_size,
+    report = {"variant": args.variant, "minutes_budget": None if args.steps else args.minutes, "steps": args.steps,
+              "batch_size": args.batch_size,
               "seed": args.seed, "episodes": args.episodes, "eval_seeds": args.eval_seeds,
               "date": datetime.now().strftime("%Y-%m-%d"),
               "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores", "curves": curves}
