@@ -239,10 +239,11 @@ def plot(report: dict, path: Path) -> None:
                 ax.set_ylabel(name)
                 ax.set_xlabel("training minutes" if xkey == "minutes" else "training steps")
                 ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=8)
+    handles, labels = axes[0, 0].get_legend_handles_labels()  # below the plots, where it hides no point
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8)
     fig.suptitle(f"Push-T {report['variant']}: lerobot-train + lerobot-eval, {report['episodes']} episodes x seeds "
                  f"{report['eval_seeds']} ({report['machine']})", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.03 * (1 + (len(labels) + 1) // 2), 1, 1))
     fig.savefig(path, dpi=110)
 
 
