@@ -213,6 +213,9 @@ def run_settings(run_dir: Path, plan_path: Path) -> str:
     parts = [f"lr {pol.get('optimizer_lr', '?'):g}",
              f"{cfg['num_workers']} worker{'s' * (cfg['num_workers'] != 1)}, "
              f"{threads or 'default'} thread{'s' * (threads != 1)}"]
+    scheduler = (cfg.get("scheduler") or {}).get("type", "cosine_annealing_with_warmup")
+    if scheduler != "cosine_annealing_with_warmup":  # another schedule than the policy's preset
+        parts.append(f"lr schedule {scheduler}")
     if pol.get("num_noise_draws", 1) != 1:
         parts.append(f"{pol['num_noise_draws']} noise draws")
     if "use_ema" in pol:
