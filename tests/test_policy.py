@@ -174,3 +174,22 @@ def test_inference_history_is_stacked_as_in_training():
         policy.select_action(obs)
         want = stacked([max(0, i) for i in range(n - 2, n + 1)])
         torch.testing.assert_close(seen[-1], want, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", ["cosine", "constant"])
+def test_learning_rate_schedules(name):
+    """After the warm-up, `cosine` decays to zero by the last step and `constant` stays at the peak."""
+    steps, warmup = 40, 10
+    opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1.0)
+    sched = small_config(scheduler_name=name, scheduler_warmup_steps=warmup).get_scheduler_preset().build(opt, steps)
+    lrs = []
+    for _ in range(steps):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs[warmup // 2] == pytest.approx(0.5)
+    after = lrs[warmup:]
+    if name == "constant":
+        assert after == pytest.approx([1.0] * len(after))
+    else:
+        assert after[0] == pytest.approx(1.0) and all(a > b for a, b in zip(after, after[1:])) and after[-1] < 0.01

@@ -12,13 +12,17 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
-from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
+from lerobot.optim.schedulers import (
+    ConstantWithWarmupSchedulerConfig,
+    CosineAnnealingWithWarmupSchedulerConfig,
+)
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from .rolling_scheduler import check_choice, check_schedule_and_target
 
 LOSS_WEIGHTINGS = ("none", "min_snr")
 NONFINITE_POLICIES = ("raise", "hold")
+SCHEDULERS = ("cosine", "constant")  # after the linear warm-up
 FEEDFORWARD_ACTIVATIONS = ("gelu", "relu")  # the two nn.TransformerEncoderLayer runs through its fused op
 
 
@@ -64,6 +68,8 @@ class RollingDiffusionConfig(PreTrainedConfig):
             slowed as training went on (benchmarks/subnormal_step.py). The CPU flag is per thread: it
             covers the calling thread and the threads started after it, so all the compute at
             ``training_threads: 1``, and the main thread's share on more. Inference is left as it is.
+        scheduler_name: the learning rate after the linear warm-up of ``scheduler_warmup_steps``:
+            ``"cosine"`` down to zero at the last step, or ``"constant"`` at ``optimizer_lr``.
     """
 
     # Inputs / output structure.
@@ -142,7 +148,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     optimizer_betas: tuple[float, float] = (0.95, 0.999)
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 1e-6
-    scheduler_name: str = "cosine"  # the one shape of get_scheduler_preset; kept so older configs load
+    scheduler_name: str = "cosine"
     scheduler_warmup_steps: int = 500
 
     def __post_init__(self) -> None:
@@ -187,7 +193,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
         self._check_choice("loss_weighting", LOSS_WEIGHTINGS)
         self._check_choice("on_nonfinite_observation", NONFINITE_POLICIES)
         self._check_choice("feedforward_activation", FEEDFORWARD_ACTIVATIONS)
-        self._check_choice("scheduler_name", ("cosine",))
+        self._check_choice("scheduler_name", SCHEDULERS)
         if not self.vision_backbone.startswith("resnet"):
             raise ValueError(f"`vision_backbone` must be a torchvision ResNet, got {self.vision_backbone!r}.")
         if self.use_group_norm and self.pretrained_backbone_weights:
@@ -224,9 +230,12 @@ class RollingDiffusionConfig(PreTrainedConfig):
             weight_decay=self.optimizer_weight_decay,
         )
 
-    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig:
-        """Linear warm-up, then cosine to zero over the rest of training: the curve of diffusers'
-        ``cosine`` schedule, which Diffusion Policy uses, built by LeRobot without diffusers."""
+    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig | ConstantWithWarmupSchedulerConfig:
+        """Linear warm-up, then ``"cosine"`` to zero over the rest of training (the curve of diffusers'
+        ``cosine`` schedule, which Diffusion Policy uses, built by LeRobot without diffusers) or
+        ``"constant"``, leaving the averaging to the EMA."""
+        if self.scheduler_name == "constant":
+            return ConstantWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
         return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
 
     def validate_features(self) -> None:
