@@ -134,10 +134,11 @@ lerobot-train \\
 {% endif %}{% if rdp.image %}| Vision backbone | {{ rdp.vision_backbone }}{% if rdp.use_group_norm %} (GroupNorm){% endif %} |
 {% endif %}{% if rdp.num_parameters %}| Parameters | {{ "{:,}".format(rdp.num_parameters) }} |
 {% endif %}
-The Push-T keypoints recipe (`configs/pusht_keypoints.json`) trains at lr 1e-3, on 1 torch thread with 2
-data loader workers: on a 2-core CPU lr 1e-3 learned faster per training minute than 3e-4, and the
-thread split runs 1.6x the steps per minute of torch's default (0.815 avg_max_reward and 22 % success
-after 40 minutes). Training flushes subnormal floats to zero (`flush_denormal`): weights and Adam moments
+The Push-T keypoints recipe (`configs/pusht_keypoints.json`) trains at lr 1e-3, constant after a 500-step
+warm-up, on 1 torch thread with 2 data loader workers: on a 2-core CPU lr 1e-3 learned faster per
+training minute than 3e-4, the constant rate ended 12,000 steps at 0.865 avg_max_reward and 36.5 %
+success where a cosine decay to zero ended at 0.806 and 30 %, and the thread split runs 1.6x the steps
+per minute of torch's default. Training flushes subnormal floats to zero (`flush_denormal`): weights and Adam moments
 that decay below 1.2e-38 had made each step more than twice as slow by 16,600 steps on an x86 CPU.
 `docs/usage.md` says what each setting changes from Diffusion Policy's recipe, and why.
 
