@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ENV = dict(os.environ, HF_HUB_OFFLINE="1", WANDB_MODE="disabled")
 
-# DiffusionPolicy at the CPU size: down_dims (64, 128, 256), DDIM-10, same window as RDP.
+# DiffusionPolicy at a CPU size: down_dims (64, 128, 256), DDIM-10, same window as RDP.
 DP_ARGS = [
     "--policy.type=diffusion", "--policy.down_dims=[64,128,256]", "--policy.horizon=16",
     "--policy.n_action_steps=8", "--policy.n_obs_steps=2", "--policy.noise_scheduler_type=DDIM",
