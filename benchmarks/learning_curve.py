@@ -213,9 +213,11 @@ def run_settings(run_dir: Path, plan_path: Path) -> str:
     parts = [f"lr {pol.get('optimizer_lr', '?'):g}",
              f"{cfg['num_workers']} worker{'s' * (cfg['num_workers'] != 1)}, "
              f"{threads or 'default'} thread{'s' * (threads != 1)}"]
-    scheduler = (cfg.get("scheduler") or {}).get("type", "cosine_annealing_with_warmup")
-    if scheduler != "cosine_annealing_with_warmup":  # another schedule than the policy's preset
-        parts.append(f"lr schedule {scheduler}")
+    sched = cfg.get("scheduler") or {}
+    kind = sched.get("type", "cosine_annealing_with_warmup")
+    # The cosine with warm-up (RDP's default, and DP's diffusers preset) goes unnamed; any other is named.
+    if kind != "cosine_annealing_with_warmup" and (kind, sched.get("name")) != ("diffuser", "cosine"):
+        parts.append(f"lr schedule {kind}")
     if pol.get("num_noise_draws", 1) != 1:
         parts.append(f"{pol['num_noise_draws']} noise draws")
     if "use_ema" in pol:
