@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 import torch
 from conftest import image_features, keypoint_obs, small_config, training_batch
@@ -192,4 +194,4 @@ def test_learning_rate_schedules(name):
     if name == "constant":
         assert after == pytest.approx([1.0] * len(after))
     else:
-        assert after[0] == pytest.approx(1.0) and all(a > b for a, b in zip(after, after[1:])) and after[-1] < 0.01
+        assert after[0] == pytest.approx(1.0) and all(a > b for a, b in itertools.pairwise(after)) and after[-1] < 0.01
