@@ -3,7 +3,7 @@
     python benchmarks/learning_curve.py                             # keypoints, 60 min each policy
     python benchmarks/learning_curve.py --minutes 120 --policies rdp
     python benchmarks/learning_curve.py --steps 24921 --checkpoints 3 --policies rdp   # a fixed step count
-    python benchmarks/learning_curve.py --variant image --minutes 60
+    python benchmarks/learning_curve.py --variant image --minutes 60 --train-threads 2 --calibration-steps 10 50
     python benchmarks/learning_curve.py --raw-weights               # also score RDP's last checkpoint without EMA
     python benchmarks/learning_curve.py --policies rdp --rdp-arg=--policy.num_noise_draws=4
     python benchmarks/learning_curve.py --no-train --include outputs/learning_curve/other/learning_curve.json
@@ -91,7 +91,7 @@ def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Name
     path = out / f"{name}_calibration.json"  # beside the run: a fresh run clears its own folder
     if path.exists():
         return json.loads(path.read_text())["seconds_per_step"]
-    first, last = 100, 400
+    first, last = args.calibration_steps
     seconds = measure_seconds_per_step([*policy_args, *common_train_args(args, data)], out / f"{name}_calibration",
                                        out / f"{name}_calibration.log", env, steps=last, first=first)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -260,6 +260,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=None,
                    help="train this many steps instead of sizing the run to --minutes (a multiple of --checkpoints)")
     p.add_argument("--checkpoints", type=int, default=5, help="evenly spaced checkpoints per run")
+    p.add_argument("--calibration-steps", type=int, nargs=2, default=[100, 400], metavar=("FIRST", "LAST"),
+                   help="the calibration run times its steps FIRST to LAST (fewer where a step takes seconds)")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--num-workers", type=int, default=2, help="lerobot-train's data loader workers, every policy")
     p.add_argument("--train-threads", type=int, default=1,
@@ -279,6 +281,8 @@ def main() -> None:
     args = p.parse_args()
     if args.steps is not None and (args.steps < args.checkpoints or args.steps % args.checkpoints):
         p.error(f"--steps {args.steps} must be a positive multiple of --checkpoints {args.checkpoints}")
+    if not 0 < args.calibration_steps[0] < args.calibration_steps[1]:
+        p.error(f"--calibration-steps {args.calibration_steps}: FIRST must be positive and below LAST")
 
     out = args.out_dir or REPO / "outputs" / "learning_curve" / args.variant
     out.mkdir(parents=True, exist_ok=True)

@@ -38,6 +38,15 @@ def test_latency_benchmark_refuses_a_missing_device(tmp_path):
     assert not any(tmp_path.iterdir())  # nothing written
 
 
+@pytest.mark.parametrize("window", [["50", "10"], ["0", "10"]])
+def test_learning_curve_refuses_a_bad_calibration_window(tmp_path, window):
+    out = tmp_path / "curve"
+    cmd = [sys.executable, str(REPO / "benchmarks" / "learning_curve.py"), "--calibration-steps", *window,
+           "--out-dir", str(out)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert run.returncode == 2 and "FIRST must be positive and below LAST" in run.stderr
+    assert not out.exists()  # refused before anything was trained or written
+
 
 def test_training_pace_is_read_from_lerobot_train_log(tmp_path):
     """The pace that sizes the demo's and the learning curve's runs comes from a real lerobot-train log."""
