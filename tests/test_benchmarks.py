@@ -43,7 +43,7 @@ def test_learning_curve_refuses_a_bad_calibration_window(tmp_path, window):
     out = tmp_path / "curve"
     cmd = [sys.executable, str(REPO / "benchmarks" / "learning_curve.py"), "--calibration-steps", *window,
            "--out-dir", str(out)]
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO, check=False)
     assert run.returncode == 2 and "FIRST must be positive and below LAST" in run.stderr
     assert not out.exists()  # refused before anything was trained or written
 
