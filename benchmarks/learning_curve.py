@@ -85,13 +85,25 @@ def checkpoint_minutes(out: Path, name: str) -> dict[int, float]:
     return minutes
 
 
+def cached_seconds_per_step(path: Path, window: list[int]) -> float | None:
+    """A cached calibration, if it timed the same step window: a pace timed over another window (the
+    first steps of a run are slower) would size the run differently from what was asked."""
+    if not path.exists():
+        return None
+    cached = json.loads(path.read_text())
+    if cached.get("measured_steps") != window:
+        print(f"{path} timed steps {cached.get('measured_steps')}, not {window}: measuring again", flush=True)
+        return None
+    return cached["seconds_per_step"]
+
+
 def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Namespace, out: Path,
               env: dict[str, str]) -> float:
     """Seconds per training step of this policy here, from a short run (cached)."""
     path = out / f"{name}_calibration.json"  # beside the run: a fresh run clears its own folder
-    if path.exists():
-        return json.loads(path.read_text())["seconds_per_step"]
     first, last = args.calibration_steps
+    if (seconds := cached_seconds_per_step(path, [first, last])) is not None:
+        return seconds
     seconds = measure_seconds_per_step([*policy_args, *common_train_args(args, data)], out / f"{name}_calibration",
                                        out / f"{name}_calibration.log", env, steps=last, first=first)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -306,7 +318,11 @@ def main() -> None:
             curves.setdefault(label, points)
     import platform
 
+    # each policy's own plan: a run resumed or planned by --steps may differ from this command's budget
+    plans = {name: json.loads(path.read_text()) for name in args.policies
+             if (path := out / f"{name}_plan.json").exists()}
     report = {"variant": args.variant, "minutes_budget": None if args.steps else args.minutes, "steps": args.steps,
+              "plans": plans,
               "batch_size": args.batch_size,
               "seed": args.seed, "episodes": args.episodes, "eval_seeds": args.eval_seeds,
               "date": datetime.now().strftime("%Y-%m-%d"),

@@ -48,6 +48,16 @@ def test_learning_curve_refuses_a_bad_calibration_window(tmp_path, window):
     assert not out.exists()  # refused before anything was trained or written
 
 
+def test_learning_curve_times_again_a_calibration_of_another_window(tmp_path):
+    from learning_curve import cached_seconds_per_step  # benchmarks/, on sys.path
+
+    path = tmp_path / "rdp_calibration.json"
+    assert cached_seconds_per_step(path, [100, 400]) is None  # nothing cached
+    path.write_text(json.dumps({"seconds_per_step": 2.5, "measured_steps": [10, 50]}))
+    assert cached_seconds_per_step(path, [10, 50]) == 2.5
+    assert cached_seconds_per_step(path, [100, 400]) is None  # another window is measured again
+
+
 def test_training_pace_is_read_from_lerobot_train_log(tmp_path):
     """The pace that sizes the demo's and the learning curve's runs comes from a real lerobot-train log."""
     from train_log import STEP_RECORD, log_records, measure_seconds_per_step  # benchmarks/, on sys.path
