@@ -125,14 +125,22 @@ def thread_split(name: str, args: argparse.Namespace) -> tuple[list[str], dict[s
     return [], dict(ENV, OMP_NUM_THREADS=str(args.train_threads)) if args.train_threads else ENV
 
 
+def plan_path(out: Path, name: str) -> Path:
+    return out / f"{name}_plan.json"
+
+
+def read_plan(out: Path, name: str) -> dict:
+    """The steps, checkpoints and threads a policy's run was planned with ({} if none was)."""
+    path = plan_path(out, name)
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
 def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     """Train ``name`` to its step budget, resuming from its last checkpoint if a run was stopped."""
     split_args, env = thread_split(name, args)
     policy_args = POLICIES[name][0](args.variant) + split_args + (args.rdp_arg if name == "rdp" else [])
     run_dir = out / name
-    plan_path = out / f"{name}_plan.json"
-    if plan_path.exists():
-        plan = json.loads(plan_path.read_text())
+    if plan := read_plan(out, name):
         asked = {"steps": args.steps} if args.steps else {"minutes": args.minutes}
         if any(plan.get(k) != v for k, v in asked.items()):
             planned = f"{plan['steps']} steps" + (f" ({plan['minutes']:g} minutes)" if plan.get("minutes") else "")
@@ -147,7 +155,7 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
         plan = {"minutes": None if args.steps else args.minutes, "seconds_per_step": seconds, "steps": steps,
                 "save_freq": steps // args.checkpoints,
                 "train_threads": args.train_threads or None}  # DP's OMP_NUM_THREADS is in no train config
-        plan_path.write_text(json.dumps(plan, indent=2))
+        plan_path(out, name).write_text(json.dumps(plan, indent=2))
     done = sorted(int(p.name) for p in (run_dir / "checkpoints").glob("[0-9]*")) if run_dir.exists() else []
     if done and done[-1] >= plan["steps"]:
         return
@@ -216,11 +224,10 @@ def curve(name: str, args: argparse.Namespace, out: Path, raw: bool = False) -> 
     return points
 
 
-def run_settings(run_dir: Path, plan_path: Path) -> str:
+def run_settings(run_dir: Path, plan: dict) -> str:
     """What the run's training config sets that a reader of the curve needs: lr, draws, EMA, threads."""
     cfg = json.loads((run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
     pol = cfg["policy"]
-    plan = json.loads(plan_path.read_text()) if plan_path.exists() else {}
     threads = plan.get("train_threads")  # runs planned before the split was recorded: torch's default
     parts = [f"lr {pol.get('optimizer_lr', '?'):g}",
              f"{cfg['num_workers']} worker{'s' * (cfg['num_workers'] != 1)}, "
@@ -302,10 +309,12 @@ def main() -> None:
     if not args.no_train:
         for name in args.policies:
             train(name, data, args, out)
+    # each policy's own plan: a run resumed or planned by --steps may differ from this command's budget
+    plans = {name: plan for name in args.policies if (plan := read_plan(out, name))}
     curves = {}
     for name in args.policies:
         if (out / name / "checkpoints").exists():
-            label = POLICIES[name][1] + run_settings(out / name, out / f"{name}_plan.json")
+            label = POLICIES[name][1] + run_settings(out / name, plans.get(name, {}))
             curves[label] = curve(name, args, out)
             if args.raw_weights and name == "rdp":
                 curves[label + ", raw weights (no EMA)"] = curve(name, args, out, raw=True)
@@ -318,9 +327,6 @@ def main() -> None:
             curves.setdefault(label, points)
     import platform
 
-    # each policy's own plan: a run resumed or planned by --steps may differ from this command's budget
-    plans = {name: json.loads(path.read_text()) for name in args.policies
-             if (path := out / f"{name}_plan.json").exists()}
     report = {"variant": args.variant, "minutes_budget": None if args.steps else args.minutes, "steps": args.steps,
               "plans": plans,
               "batch_size": args.batch_size,
