@@ -200,13 +200,40 @@ def evaluate(ckpt: Path, eval_root: Path, args: argparse.Namespace) -> dict:
                        eval_root / f"seed{seed}_ep{args.episodes}.log")
             shutil.rmtree(eval_dir, ignore_errors=True)
             tmp.rename(eval_dir)
-        per_seed.append(json.loads(info.read_text())["overall"])
+        overall = json.loads(info.read_text())["overall"]
+        per_seed.append({"seed": seed, "avg_max_reward": overall["avg_max_reward"],
+                         "pc_success": overall["pc_success"]})
+    return summarise(per_seed)
+
+
+def summarise(per_seed: list[dict]) -> dict:
+    """One checkpoint's score: the mean over eval seeds, and their spread for the plot's bars."""
     reward = [o["avg_max_reward"] for o in per_seed]
     success = [o["pc_success"] for o in per_seed]
     return {"avg_max_reward": float(np.mean(reward)), "avg_max_reward_std": float(np.std(reward)),
             "pc_success": float(np.mean(success)), "pc_success_std": float(np.std(success)),
-            "per_seed": [{"seed": s, "avg_max_reward": r, "pc_success": c}
-                         for s, r, c in zip(args.eval_seeds, reward, success, strict=True)]}
+            "per_seed": per_seed}
+
+
+def included_curves(path: Path, variant: str, episodes: int, seeds: list[int]) -> dict[str, list[dict]]:
+    """Another run's curves, scored on this run's eval seeds only, so both are averaged over the same
+    episodes: a run evaluated on more seeds is cut down to these from its per-seed scores."""
+    other = json.loads(path.read_text())
+    if (other["variant"], other["episodes"]) != (variant, episodes) or not set(seeds) <= set(other["eval_seeds"]):
+        raise SystemExit(f"{path} is for {other['variant']} with {other['episodes']} episodes x seeds "
+                         f"{other['eval_seeds']}: not comparable with this run's {variant}, {episodes} "
+                         f"episodes x seeds {seeds}")
+    curves = {}
+    for label, points in other["curves"].items():
+        kept = []
+        for pt in points:
+            by_seed = {o["seed"]: o for o in pt.get("per_seed", [])}
+            if other["eval_seeds"] != seeds and not set(seeds) <= set(by_seed):
+                raise SystemExit(f"{path}: {label} at step {pt['step']} has no per-seed scores for seeds {seeds}")
+            score = summarise([by_seed[s] for s in seeds]) if other["eval_seeds"] != seeds else {}
+            kept.append({**pt, **score})
+        curves[label] = kept
+    return curves
 
 
 def curve(name: str, args: argparse.Namespace, out: Path, raw: bool = False) -> list[dict]:
@@ -294,7 +321,8 @@ def main() -> None:
                    help="also evaluate the raw (non-EMA) weights of RDP's last checkpoint")
     p.add_argument("--no-train", action="store_true", help="only evaluate and plot what is there")
     p.add_argument("--include", type=Path, action="append", default=[], metavar="JSON",
-                   help="also plot the curves of another run's learning_curve.json (same variant and seeds)")
+                   help="also plot the curves of another run's learning_curve.json (same variant and episodes, "
+                        "evaluated on at least this run's seeds: it is scored on these only)")
     p.add_argument("--out-dir", type=Path, default=None)
     p.add_argument("--zarr", default=str(REPO.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr"))
     args = p.parse_args()
@@ -319,11 +347,7 @@ def main() -> None:
             if args.raw_weights and name == "rdp":
                 curves[label + ", raw weights (no EMA)"] = curve(name, args, out, raw=True)
     for path in args.include:
-        other = json.loads(path.read_text())
-        if (other["variant"], other["eval_seeds"], other["episodes"]) != (args.variant, args.eval_seeds, args.episodes):
-            raise SystemExit(f"{path} is for {other['variant']} with {other['episodes']} episodes x seeds "
-                             f"{other['eval_seeds']}: not comparable with this run's curves")
-        for label, points in other["curves"].items():
+        for label, points in included_curves(path, args.variant, args.episodes, args.eval_seeds).items():
             curves.setdefault(label, points)
     import platform
 

@@ -58,6 +58,27 @@ def test_learning_curve_times_again_a_calibration_of_another_window(tmp_path):
     assert cached_seconds_per_step(path, [100, 400]) is None  # another window is measured again
 
 
+def test_learning_curve_includes_another_run_on_this_runs_seeds_only(tmp_path):
+    """A run evaluated on four seeds is plotted beside a two-seed run on those two seeds' episodes."""
+    from learning_curve import included_curves  # benchmarks/, on sys.path
+
+    scores = {1000: (0.8, 20.0), 2000: (0.6, 10.0), 3000: (0.9, 30.0), 4000: (0.9, 40.0)}
+    per_seed = [{"seed": s, "avg_max_reward": r, "pc_success": c} for s, (r, c) in scores.items()]
+    point = {"step": 100, "minutes": 1.0, "avg_max_reward": 0.8, "avg_max_reward_std": 0.12,
+             "pc_success": 25.0, "pc_success_std": 11.2, "per_seed": per_seed}
+    path = tmp_path / "learning_curve.json"
+    path.write_text(json.dumps({"variant": "keypoints", "episodes": 50, "eval_seeds": list(scores),
+                                "curves": {"RDP": [point]}}))
+    (pt,) = included_curves(path, "keypoints", 50, [1000, 2000])["RDP"]
+    assert (pt["step"], pt["minutes"]) == (100, 1.0)
+    assert pt["avg_max_reward"] == pytest.approx(0.7) and pt["avg_max_reward_std"] == pytest.approx(0.1)
+    assert pt["pc_success"] == pytest.approx(15.0) and [o["seed"] for o in pt["per_seed"]] == [1000, 2000]
+    assert included_curves(path, "keypoints", 50, list(scores))["RDP"] == [point]  # same seeds: as saved
+    for variant, episodes, seeds in [("image", 50, [1000]), ("keypoints", 20, [1000]), ("keypoints", 50, [5000])]:
+        with pytest.raises(SystemExit, match="not comparable"):
+            included_curves(path, variant, episodes, seeds)
+
+
 def test_training_pace_is_read_from_lerobot_train_log(tmp_path):
     """The pace that sizes the demo's and the learning curve's runs comes from a real lerobot-train log."""
     from train_log import STEP_RECORD, log_records, measure_seconds_per_step  # benchmarks/, on sys.path
