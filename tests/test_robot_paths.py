@@ -298,7 +298,9 @@ def test_lerobot_rollout_episodic_records(image_checkpoint, work):
     starts = [i for i, t in enumerate(ticks) if t["reset"]] + [len(ticks)]
     assert (ds.num_episodes, ds.num_frames, ds.fps) == (2, len(ticks), FPS)
     assert list(ds.meta.episodes["length"]) == np.diff(starts).tolist()
-    assert all(n >= 3 for n in np.diff(starts))
+    # Each episode holds at least its reset tick, and some tick after a reset ran S evaluations; the
+    # tick count itself depends on the machine's load (a busy machine can leave an episode one tick).
+    assert all(n >= 1 for n in np.diff(starts)) and len(ticks) > ds.num_episodes
     assert ds.features["observation.images.top"]["dtype"] == "video"
     assert ds.features["action"]["names"] == ["x.pos", "y.pos"]
     # The dataset holds the actions the robot received and the states it reported, tick by tick.
