@@ -223,16 +223,16 @@ def included_curves(path: Path, variant: str, episodes: int, seeds: list[int]) -
         raise SystemExit(f"{path} is for {other['variant']} with {other['episodes']} episodes x seeds "
                          f"{other['eval_seeds']}: not comparable with this run's {variant}, {episodes} "
                          f"episodes x seeds {seeds}")
+    if other["eval_seeds"] == seeds:
+        return other["curves"]
     curves = {}
     for label, points in other["curves"].items():
-        kept = []
+        curves[label] = []
         for pt in points:
             by_seed = {o["seed"]: o for o in pt.get("per_seed", [])}
-            if other["eval_seeds"] != seeds and not set(seeds) <= set(by_seed):
+            if not set(seeds) <= set(by_seed):
                 raise SystemExit(f"{path}: {label} at step {pt['step']} has no per-seed scores for seeds {seeds}")
-            score = summarise([by_seed[s] for s in seeds]) if other["eval_seeds"] != seeds else {}
-            kept.append({**pt, **score})
-        curves[label] = kept
+            curves[label].append({**pt, **summarise([by_seed[s] for s in seeds])})
     return curves
 
 
