@@ -295,7 +295,7 @@ def plot(report: dict, path: Path) -> None:
     fig.suptitle(f"Push-T {report['variant']}: lerobot-train + lerobot-eval, {report['episodes']} episodes x seeds "
                  f"{report['eval_seeds']} ({report['machine']})", fontsize=10)
     fig.tight_layout(rect=(0, 0.03 * (1 + (len(labels) + 1) // 2), 1, 1))
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # a long label stays inside the picture
 
 
 def main() -> None:
