@@ -255,6 +255,10 @@ def test_model_card_renders_without_network(monkeypatch):
     card = RollingDiffusionPolicy(small_config(training_threads=1)).generate_model_card(
         "lerobot/pusht", "rolling_diffusion", None, None)
     assert "| Torch threads in training (`training_threads`) | 1 |" in card.text
+    assert "| Learning rate (cosine after 500 warm-up steps) |" in card.text
+    card = RollingDiffusionPolicy(small_config(scheduler_name="constant", scheduler_warmup_steps=20)
+                                  ).generate_model_card("lerobot/pusht", "rolling_diffusion", None, None)
+    assert "| Learning rate (constant after 20 warm-up steps) |" in card.text
 
 
 # ---------------------------------------------------------------------------- old checkpoints

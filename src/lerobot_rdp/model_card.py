@@ -129,7 +129,7 @@ lerobot-train \\
 | Denoiser | transformer, dim {{ rdp.dim_model }}, {{ rdp.n_layers }} layers, {{ rdp.n_heads }} heads, {{ rdp.feedforward_activation }} |
 | Weights | {% if rdp.use_ema %}exponential moving average of the training weights (power {{ rdp.ema_power }}, max decay {{ rdp.ema_max_decay }}){% else %}the training weights (no EMA){% endif %} |
 | (time, noise) draws per window in training | {{ rdp.num_noise_draws }} |
-| Learning rate (cosine with warm-up) | {{ rdp.optimizer_lr }} |
+| Learning rate ({{ "constant" if rdp.scheduler_name == "constant" else "cosine" }} after {{ rdp.scheduler_warmup_steps }} warm-up steps) | {{ rdp.optimizer_lr }} |
 {% if rdp.training_threads %}| Torch threads in training (`training_threads`) | {{ rdp.training_threads }} |
 {% endif %}{% if rdp.image %}| Vision backbone | {{ rdp.vision_backbone }}{% if rdp.use_group_norm %} (GroupNorm){% endif %} |
 {% endif %}{% if rdp.num_parameters %}| Parameters | {{ "{:,}".format(rdp.num_parameters) }} |
@@ -137,7 +137,8 @@ lerobot-train \\
 The Push-T keypoints recipe (`configs/pusht_keypoints.json`) trains at lr 1e-3, constant after a 500-step
 warm-up, on 1 torch thread with 2 data loader workers: on a 2-core CPU lr 1e-3 learned faster per
 training minute than 3e-4, the constant rate ended 12,000 steps at 0.865 avg_max_reward and 36.5 %
-success where a cosine decay to zero ended at 0.806 and 30 %, and the thread split runs 1.6x the steps
+success where a cosine decay to zero ended at 0.806 and 30 % (and at 33,228 steps 53.5 % success against
+the cosine's 43.5 %), and the thread split runs 1.6x the steps
 per minute of torch's default. Training flushes subnormal floats to zero (`flush_denormal`): weights and Adam moments
 that decay below 1.2e-38 had made each step more than twice as slow by 16,600 steps on an x86 CPU.
 `docs/usage.md` says what each setting changes from Diffusion Policy's recipe, and why.
@@ -196,7 +197,8 @@ def rdp_context(policy: RollingDiffusionPolicy) -> dict[str, Any]:
     names = ("horizon", "num_inference_steps", "num_init_steps", "p_init", "prediction_type",
              "noise_schedule", "n_obs_steps", "n_action_steps", "dim_model", "n_layers", "n_heads",
              "feedforward_activation", "vision_backbone", "use_group_norm", "use_ema", "ema_power",
-             "ema_max_decay", "num_noise_draws", "optimizer_lr", "training_threads")
+             "ema_max_decay", "num_noise_draws", "optimizer_lr", "scheduler_name", "scheduler_warmup_steps",
+             "training_threads")
     ctx = {name: getattr(cfg, name) for name in names}
     ctx["image"] = bool(cfg.image_features)
     ctx["env_state"] = cfg.env_state_feature is not None
