@@ -105,7 +105,7 @@ def evaluate(checkpoint: Path, eval_root: Path, seeds: list[int], episodes: int)
     return {"n_episodes": sum(o["n_episodes"] for o in per_seed),
             "avg_max_reward": round(float(np.mean([o["avg_max_reward"] for o in per_seed])), 3),
             "pc_success": round(float(np.mean([o["pc_success"] for o in per_seed])), 1),
-            "per_seed": {s: (round(o["avg_max_reward"], 3), o["pc_success"]) for s, o in zip(seeds, per_seed, strict=True)}}
+            "per_seed": {s: (round(o["avg_max_reward"], 3), round(o["pc_success"], 1)) for s, o in zip(seeds, per_seed, strict=True)}}
 
 
 def main() -> None:
