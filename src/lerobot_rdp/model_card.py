@@ -129,7 +129,7 @@ lerobot-train \\
 | Denoiser | transformer, dim {{ rdp.dim_model }}, {{ rdp.n_layers }} layers, {{ rdp.n_heads }} heads, {{ rdp.feedforward_activation }} |
 | Weights | {% if rdp.use_ema %}exponential moving average of the training weights (power {{ rdp.ema_power }}, max decay {{ rdp.ema_max_decay }}){% else %}the training weights (no EMA){% endif %} |
 | (time, noise) draws per window in training | {{ rdp.num_noise_draws }} |
-| Learning rate ({{ "constant" if rdp.scheduler_name == "constant" else "cosine" }} after {{ rdp.scheduler_warmup_steps }} warm-up steps) | {{ rdp.optimizer_lr }} |
+| Learning rate ({{ rdp.scheduler_name }} after {{ rdp.scheduler_warmup_steps }} warm-up steps) | {{ rdp.optimizer_lr }} |
 {% if rdp.training_threads %}| Torch threads in training (`training_threads`) | {{ rdp.training_threads }} |
 {% endif %}{% if rdp.image %}| Vision backbone | {{ rdp.vision_backbone }}{% if rdp.use_group_norm %} (GroupNorm){% endif %} |
 {% endif %}{% if rdp.num_parameters %}| Parameters | {{ "{:,}".format(rdp.num_parameters) }} |
