@@ -92,6 +92,26 @@ def test_add_noise_per_token(schedule):
         assert 0 < s.alpha_sigma(torch.ones(1))[0].item() < 0.05  # capped: alpha(1) > 0
 
 
+@pytest.mark.parametrize("schedule", ["cosine", "squaredcos_cap_v2"])
+def test_noise_shift_divides_snr(schedule):
+    base = RollingDiffusionScheduler(W, noise_schedule=schedule)
+    shifted = RollingDiffusionScheduler(W, noise_schedule=schedule, noise_shift=2.0)
+    tau = torch.linspace(0.0, 1.0, 33)
+    (a0, s0), (a1, s1) = base.alpha_sigma(tau), shifted.alpha_sigma(tau)
+    torch.testing.assert_close(a1**2 + s1**2, torch.ones_like(a1))
+    inner = slice(1, -1) if schedule == "cosine" else slice(1, None)  # where the SNR is finite and > 0
+    torch.testing.assert_close((a1 / s1)[inner] ** 2, (a0 / s0)[inner] ** 2 / 4.0, rtol=1e-4, atol=0)
+    assert a1[0] == 1 and s1[0] == 0  # tau = 0 stays clean
+    if schedule == "cosine":
+        assert a1[-1] == 0 and s1[-1] == 1  # tau = 1 stays pure noise
+    assert (s1[1:-1] > s0[1:-1]).all()  # more noise at every inner time
+    # The unshifted schedule is bit for bit the one before the option.
+    unshifted = RollingDiffusionScheduler(W, noise_schedule=schedule, noise_shift=1.0)
+    assert torch.equal(unshifted.alpha_sigma(tau)[1], s0)
+    with pytest.raises(ValueError, match="noise_shift"):
+        RollingDiffusionScheduler(W, noise_shift=-1.0)
+
+
 def test_step_leaves_unchanged_tokens_bit_exact():
     s = RollingDiffusionScheduler(W, prediction_type="v_prediction")
     x = torch.randn(2, W, 3)
@@ -118,20 +138,21 @@ def oracle_output(s: RollingDiffusionScheduler, x0: torch.Tensor, sample: torch.
 
 
 @pytest.mark.parametrize(
-    "schedule,prediction,steps,k_init",
+    "schedule,prediction,steps,k_init,shift",
     [
-        ("cosine", "sample", 1, W),
-        ("cosine", "v_prediction", 2, 3),
-        ("squaredcos_cap_v2", "epsilon", 1, 5),
-        ("squaredcos_cap_v2", "sample", 3, 1),
+        ("cosine", "sample", 1, W, 1.0),
+        ("cosine", "sample", 1, W, 2.0),
+        ("cosine", "v_prediction", 2, 3, 1.0),
+        ("squaredcos_cap_v2", "epsilon", 1, 5, 1.0),
+        ("squaredcos_cap_v2", "sample", 3, 1, 3.0),
     ],
 )
-def test_oracle_loop_reproduces_trajectory(schedule, prediction, steps, k_init):
+def test_oracle_loop_reproduces_trajectory(schedule, prediction, steps, k_init, shift):
     """Init + rolling driven by a perfect denoiser emit the known trajectory, and every window the
     denoiser sees lies exactly at ``alpha(tau) x0 + sigma(tau) eps`` for the noise drawn for that
     token: an index or time off by one breaks both."""
     s = RollingDiffusionScheduler(W, noise_schedule=schedule, prediction_type=prediction,
-                                  num_inference_steps=steps, num_init_steps=k_init)
+                                  num_inference_steps=steps, num_init_steps=k_init, noise_shift=shift)
     n_actions, batch, dim = 40, 2, 2
     g = torch.Generator().manual_seed(0)
     t = torch.linspace(0, 4 * math.pi, n_actions + W)

@@ -3,11 +3,12 @@
 Fields that mean what a `DiffusionConfig` field means carry its name (`n_obs_steps`, `horizon`,
 `vision_backbone`, `crop_shape`, `prediction_type`, `clip_sample`, `optimizer_lr`, ...), so a LeRobot
 user's habits carry over. The RDP-specific knobs are `num_inference_steps` (S, network evaluations per
-action), `num_init_steps` (K_init), `p_init` and `noise_schedule`.
+action), `num_init_steps` (K_init), `p_init`, `noise_schedule` and `noise_shift`.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
@@ -60,6 +61,10 @@ class RollingDiffusionConfig(PreTrainedConfig):
         noise_schedule: ``"cosine"`` or ``"squaredcos_cap_v2"`` (Diffusion Policy's DDPM schedule over
             ``num_train_timesteps`` steps, mapped onto [0, 1]).
         num_train_timesteps: the discretisation of ``"squaredcos_cap_v2"``.
+        noise_shift: divides the schedule's signal-to-noise ratio by ``noise_shift ** 2`` at every time.
+            Above 1, each action keeps more noise until nearer the window's front, so it is settled from
+            fresher observations. 1 (the default, and what checkpoints saved before the field used)
+            leaves the schedule as it is.
         prediction_type: what the denoiser predicts: ``"sample"`` (the clean window), ``"epsilon"`` or
             ``"v_prediction"``.
         clip_sample, clip_sample_range: clip the clean-window estimate to ``[-range, range]`` at each
@@ -144,6 +149,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     # Rolling diffusion.
     noise_schedule: str = "cosine"
     num_train_timesteps: int = 100
+    noise_shift: float = 1.0
     prediction_type: str = "sample"
     clip_sample: bool = True
     clip_sample_range: float = 1.0
@@ -207,6 +213,9 @@ class RollingDiffusionConfig(PreTrainedConfig):
                 f"`n_action_steps` ({self.n_action_steps}) cannot exceed the window `horizon` "
                 f"({self.horizon}): raise `horizon` or lower `n_action_steps`."
             )
+        if not (math.isfinite(self.noise_shift) and self.noise_shift > 0):
+            raise ValueError(f"`noise_shift` must be a finite number > 0 (1 leaves the noise schedule as it "
+                             f"is), got {self.noise_shift}.")
         if not 0.0 <= self.p_init <= 1.0:
             raise ValueError(f"`p_init` is a probability and must lie in [0, 1], got {self.p_init}.")
         if self.dim_model % self.n_heads != 0:

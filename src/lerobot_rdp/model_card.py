@@ -135,7 +135,7 @@ avg_max_reward and **{{ "%.1f" | format(evaluation.pc_success) }} %** success ov
 | Init-phase evaluations K_init (`num_init_steps`) | {{ rdp.num_init_steps }} |
 | Init-sample fraction in training `p_init` | {{ rdp.p_init }} |
 | Prediction type | `{{ rdp.prediction_type }}` |
-| Noise schedule | `{{ rdp.noise_schedule }}` |
+| Noise schedule | `{{ rdp.noise_schedule }}`{% if rdp.noise_shift != 1.0 %}, SNR shifted by {{ rdp.noise_shift }}{% endif %} |
 | Observation steps | {{ rdp.n_obs_steps }} |
 | Actions per `predict_action_chunk` | {{ rdp.n_action_steps }} |
 | Denoiser | transformer, dim {{ rdp.dim_model }}, {{ rdp.n_layers }} layers, {{ rdp.n_heads }} heads, {{ rdp.feedforward_activation }} |
@@ -199,7 +199,7 @@ Rolling Diffusion Policy follows Jung et al.; please cite it together with LeRob
 def rdp_context(cfg: RollingDiffusionConfig) -> dict[str, Any]:
     """The RDP-specific values the card shows."""
     names = ("horizon", "num_inference_steps", "num_init_steps", "p_init", "prediction_type",
-             "noise_schedule", "n_obs_steps", "n_action_steps", "dim_model", "n_layers", "n_heads",
+             "noise_schedule", "noise_shift", "n_obs_steps", "n_action_steps", "dim_model", "n_layers", "n_heads",
              "feedforward_activation", "vision_backbone", "use_group_norm", "use_ema", "ema_power",
              "ema_max_decay", "num_noise_draws", "optimizer_lr", "scheduler_name", "scheduler_warmup_steps",
              "training_threads")

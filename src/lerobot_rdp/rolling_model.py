@@ -49,6 +49,7 @@ class RollingDiffusionModel(nn.Module):
             num_inference_steps=config.num_inference_steps,
             num_init_steps=config.num_init_steps,
             num_train_timesteps=config.num_train_timesteps,
+            noise_shift=config.noise_shift,
         )
         self._time_emb_cache: dict[tuple, Tensor] = {}
         self._time_emb_weights: tuple = ()

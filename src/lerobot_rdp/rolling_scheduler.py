@@ -91,6 +91,10 @@ class RollingDiffusionScheduler:
         clip_sample: clip the clean-window estimate to ``[-clip_sample_range, clip_sample_range]``.
         num_inference_steps: rolling steps per emitted action (``S``, network evaluations per action).
         num_init_steps: steps of the init phase that turns pure noise into a rolling window (``K_init``).
+        noise_shift: divides the signal-to-noise ratio at every time by ``noise_shift ** 2`` (the
+            resolution shift of Hoogeboom et al.'s simple diffusion and of SD3). Above 1, a token keeps
+            more of its noise until nearer the window's front, so an action is settled from fresher
+            observations; 1 leaves the schedule as it is.
     """
 
     def __init__(
@@ -103,9 +107,13 @@ class RollingDiffusionScheduler:
         num_inference_steps: int = 1,
         num_init_steps: int = 16,
         num_train_timesteps: int = 100,
+        noise_shift: float = 1.0,
     ) -> None:
         if window_size < 1:
             raise ValueError(f"window_size must be >= 1, got {window_size}.")
+        if not (math.isfinite(noise_shift) and noise_shift > 0):
+            raise ValueError(f"noise_shift must be a finite number > 0, got {noise_shift}.")
+        self.noise_shift = float(noise_shift)
         check_schedule_and_target(noise_schedule, prediction_type)
         self.window_size = window_size
         self.noise_schedule = noise_schedule
@@ -188,6 +196,14 @@ class RollingDiffusionScheduler:
 
     def alpha_sigma(self, tau: Tensor) -> tuple[Tensor, Tensor]:
         """Signal and noise scales at per-token time ``tau`` (``alpha^2 + sigma^2 = 1``)."""
+        alpha, sigma = self._base_alpha_sigma(tau)
+        if self.noise_shift == 1.0:
+            return alpha, sigma
+        # SNR / shift^2, keeping alpha^2 + sigma^2 = 1 and both ends (sigma = 0 clean, alpha = 0 noise).
+        norm = torch.sqrt(alpha**2 + (self.noise_shift * sigma) ** 2)
+        return alpha / norm, self.noise_shift * sigma / norm
+
+    def _base_alpha_sigma(self, tau: Tensor) -> tuple[Tensor, Tensor]:
         if self.noise_schedule == "cosine":
             alpha, sigma = torch.cos(tau * (math.pi / 2)), torch.sin(tau * (math.pi / 2))
             # cos(pi/2) is 4e-8 in float32, not 0: pin the ends so tau = 0 and 1 are exact.
