@@ -165,6 +165,22 @@ def test_padding_and_clean_tokens_are_masked():
     assert loss.max() < 1.0
 
 
+def test_training_at_inference_times_feeds_the_sampler_rows():
+    """``training_times="inference"``: the denoiser is trained only on the time rows it is called with
+    at inference."""
+    policy = RollingDiffusionPolicy(small_config(training_times="inference", p_init=0.5)).train()
+    seen = []
+    policy.model.denoiser.register_forward_hook(lambda _m, args, _out: seen.append(args[1].clone()))
+    batch = {"observation.state": torch.rand(64, 2, 2),
+             "observation.environment_state": torch.rand(64, 2, 16),
+             "action": torch.rand(64, 8, 2), "action_is_pad": torch.zeros(64, 8, dtype=torch.bool)}
+    loss, _ = policy.forward(batch)
+    assert torch.isfinite(loss)
+    scheduler = policy.model.scheduler
+    rows = torch.cat([scheduler.rolling_schedule[:-1], scheduler.init_schedule[:-1]])
+    assert (seen[0][:, None] == rows[None]).all(-1).any(1).all()
+
+
 def test_inference_history_is_stacked_as_in_training():
     """The denoiser must see the cached frames exactly as training stacks a sample's observations
     (oldest first, the newest last; the first frame repeated at an episode's start)."""

@@ -76,6 +76,24 @@ def test_training_time_mix():
     assert 0.23 < (mixed[:, 0] > 1 / W).float().mean() < 0.30
 
 
+@pytest.mark.parametrize("steps,k_init", [(1, W), (3, 2)])
+def test_training_at_inference_times(steps, k_init):
+    """Every drawn row is one a network evaluation starts from, each of them is drawn, and init rows come
+    with probability p_init."""
+    s = RollingDiffusionScheduler(W, num_inference_steps=steps, num_init_steps=k_init)
+    torch.manual_seed(0)
+    drawn = s.sample_training_times(4000, p_init=0.25, at_inference_times=True)
+    rolling, init = s.rolling_schedule[:-1], s.init_schedule[:-1]
+    is_rolling = (drawn[:, None] == rolling[None]).all(-1)  # (N, steps)
+    is_init = (drawn[:, None] == init[None]).all(-1)
+    assert (is_rolling.any(1) | is_init.any(1)).all()
+    assert is_rolling.any(0).all() and is_init.any(0).all()
+    # The init phase's first rows differ from every rolling row: count those draws.
+    only_init = is_init.any(1) & ~is_rolling.any(1)
+    share_distinct = (~(init[:, None] == rolling[None]).all(-1).any(1)).float().mean()
+    assert abs(only_init.float().mean() - 0.25 * share_distinct) < 0.03
+
+
 @pytest.mark.parametrize("schedule", ["cosine", "squaredcos_cap_v2"])
 def test_add_noise_per_token(schedule):
     s = RollingDiffusionScheduler(W, noise_schedule=schedule)

@@ -21,6 +21,7 @@ from lerobot_rdp import RollingDiffusionPolicy
         ({"prediction_type": "epsilon"}, "alpha\\(1\\) = 0"),
         ({"noise_schedule": "linear"}, "noise_schedule"),
         ({"noise_shift": 0.0}, "noise_shift"),
+        ({"training_times": "discrete"}, "training_times"),
         ({"noise_shift": float("nan")}, "noise_shift"),
         ({"scheduler_name": "linear"}, "scheduler_name"),
         ({"pretrained_backbone_weights": "ResNet18_Weights.IMAGENET1K_V1"}, "use_group_norm"),

@@ -22,6 +22,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from .rolling_scheduler import check_choice, check_schedule_and_target
 
 LOSS_WEIGHTINGS = ("none", "min_snr")
+TRAINING_TIMES = ("uniform", "inference")
 NONFINITE_POLICIES = ("raise", "hold")
 SCHEDULERS = ("cosine", "constant")  # after the linear warm-up
 FEEDFORWARD_ACTIVATIONS = ("gelu", "relu")  # the two nn.TransformerEncoderLayer runs through its fused op
@@ -74,6 +75,11 @@ class RollingDiffusionConfig(PreTrainedConfig):
             first call after ``reset()``.
         p_init: fraction of training samples drawn from the init reparametrisation (paper eq. 8) instead
             of the rolling one (eq. 7).
+        training_times: ``"uniform"`` draws each sample's global time ``t ~ U(0, 1)`` (the paper);
+            ``"inference"`` draws it from the rows the sampler visits at this config's
+            ``num_inference_steps`` and ``num_init_steps``, so the network learns only noise patterns
+            it meets at inference. Another ``S`` or ``K_init`` at inference is then outside what it
+            was trained on.
         loss_weighting: ``"none"`` (plain per-token MSE) or ``"min_snr"`` (weight ``min(SNR, 5)``
             expressed for the chosen prediction target).
         do_mask_loss_for_padding: leave the padded actions past an episode's end out of the loss.
@@ -156,6 +162,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     num_inference_steps: int = 1
     num_init_steps: int = 16
     p_init: float = 0.1
+    training_times: str = "uniform"
     loss_weighting: str = "none"
     do_mask_loss_for_padding: bool = True
     num_noise_draws: int = 1
@@ -224,6 +231,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
             )
         check_schedule_and_target(self.noise_schedule, self.prediction_type)
         self._check_choice("loss_weighting", LOSS_WEIGHTINGS)
+        self._check_choice("training_times", TRAINING_TIMES)
         self._check_choice("on_nonfinite_observation", NONFINITE_POLICIES)
         self._check_choice("feedforward_activation", FEEDFORWARD_ACTIVATIONS)
         self._check_choice("scheduler_name", SCHEDULERS)

@@ -65,7 +65,10 @@ class RollingDiffusionModel(nn.Module):
         if draws > 1:
             cond, actions = cond.repeat_interleave(draws, 0), actions.repeat_interleave(draws, 0)
             pad = None if pad is None else pad.repeat_interleave(draws, 0)
-        tau = self.scheduler.sample_training_times(actions.shape[0], self.config.p_init, actions.device)
+        tau = self.scheduler.sample_training_times(
+            actions.shape[0], self.config.p_init, actions.device,
+            at_inference_times=self.config.training_times == "inference",
+        )
         noise = torch.randn_like(actions)
         pred = self.denoiser(self.scheduler.add_noise(actions, noise, tau), tau, cond)
         target = self.scheduler.get_target(actions, noise, tau)

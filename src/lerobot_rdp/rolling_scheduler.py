@@ -172,11 +172,21 @@ class RollingDiffusionScheduler:
         return (w / self.window_size + t.float().unsqueeze(-1)).clamp(0.0, 1.0)
 
     def sample_training_times(
-        self, batch_size: int, p_init: float, device: torch.device | str = "cpu", generator=None
+        self, batch_size: int, p_init: float, device: torch.device | str = "cpu", generator=None,
+        at_inference_times: bool = False,
     ) -> Tensor:
-        """Draw ``t ~ U(0, 1)`` and, with probability ``p_init``, use the init reparametrisation."""
-        t = torch.rand(batch_size, device=device, generator=generator)
+        """Draw ``t ~ U(0, 1)`` and, with probability ``p_init``, use the init reparametrisation.
+
+        ``at_inference_times``: draw ``t`` from the steps ``set_timesteps`` fixed instead (each row a
+        network evaluation of either phase starts from), so that every sample is one the sampler meets.
+        """
         use_init = torch.rand(batch_size, device=device, generator=generator) < p_init
+        if at_inference_times:
+            rolling, init = self.rolling_schedule[:-1].to(device), self.init_schedule[:-1].to(device)
+            pick_rolling = torch.randint(len(rolling), (batch_size,), device=device, generator=generator)
+            pick_init = torch.randint(len(init), (batch_size,), device=device, generator=generator)
+            return torch.where(use_init.unsqueeze(-1), init[pick_init], rolling[pick_rolling])
+        t = torch.rand(batch_size, device=device, generator=generator)
         return torch.where(use_init.unsqueeze(-1), self.init_times(t), self.rolling_times(t))
 
     # ------------------------------------------------------------------------------------ noise level
