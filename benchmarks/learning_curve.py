@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 from baselines import DP_ARGS, DP_CHI_ARGS
 
+from lerobot_rdp.configuration_rolling_diffusion import RollingDiffusionConfig
 from lerobot_rdp.pusht.lerobot_runs import (
     BIN,
     eval_command,
@@ -65,6 +66,9 @@ POLICIES = {
     "dp_lr1e-3": (lambda variant: [*DP_ARGS, "--policy.optimizer_lr=1e-3"], "DP"),
     "dp_chi": (lambda variant: DP_CHI_ARGS, "DP 256-512-1024"),
 }
+# RDP recipe fields a curve's label names when a run sets them otherwise than the shipped config.
+RDP_RECIPE_FIELDS = ("loss_weighting", "noise_shift", "training_times", "p_init", "prediction_type",
+                     "noise_schedule", "horizon", "n_obs_steps")
 CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
 
 
@@ -281,11 +285,14 @@ def run_settings(run_dir: Path, plan: dict, variant: str) -> str:
     # The cosine with warm-up (RDP's default, and DP's diffusers preset) goes unnamed; any other is named.
     if kind != "cosine_annealing_with_warmup" and (kind, sched.get("name")) != ("diffuser", "cosine"):
         parts.append(f"lr schedule {kind}")
-    if pol.get("type") == "rolling_diffusion":  # a denoiser other than the shipped config's is named
+    if pol.get("type") == "rolling_diffusion":  # what differs from the shipped config is named
         shipped = json.loads(rdp_config(variant).read_text())["policy"]
         ran = (pol.get("n_layers"), pol.get("dim_model"))
         if ran != (shipped.get("n_layers"), shipped.get("dim_model")):
             parts.append(f"denoiser {ran[0]} x {ran[1]}")
+        defaults = RollingDiffusionConfig.__dataclass_fields__
+        parts += [f"{key} {pol[key]}" for key in RDP_RECIPE_FIELDS
+                  if key in pol and pol[key] != shipped.get(key, defaults[key].default)]
     if pol.get("num_noise_draws", 1) != 1:
         parts.append(f"{pol['num_noise_draws']} noise draws")
     if "use_ema" in pol:

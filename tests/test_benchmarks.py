@@ -95,6 +95,21 @@ def test_learning_curve_keeps_an_included_curve_whose_label_this_run_uses():
     assert list(curves) == ["RDP", "RDP, other.json", "DP"]
 
 
+def test_learning_curve_label_names_what_a_run_changed_in_the_recipe(tmp_path):
+    """A run trained with an ``--rdp-arg`` that changes the shipped recipe is told apart by its label."""
+    from learning_curve import rdp_config, run_settings  # benchmarks/, on sys.path
+
+    shipped = json.loads(rdp_config("keypoints").read_text())
+    cfg = {**shipped, "policy": {**shipped["policy"], "loss_weighting": "min_snr", "noise_shift": 1.0}}
+    saved = tmp_path / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    saved.parent.mkdir(parents=True)
+    saved.write_text(json.dumps(cfg))
+    label = run_settings(tmp_path, {"train_threads": 1}, "keypoints")
+    assert "loss_weighting min_snr" in label and "noise_shift" not in label  # 1.0 is the default
+    saved.write_text(json.dumps(shipped))
+    assert "loss_weighting" not in run_settings(tmp_path, {"train_threads": 1}, "keypoints")
+
+
 @pytest.mark.slow
 def test_training_pace_is_read_from_lerobot_train_log(tmp_path):
     """The pace that sizes the demo's and the learning curve's runs comes from a real lerobot-train log."""
