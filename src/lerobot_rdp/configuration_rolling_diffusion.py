@@ -8,7 +8,6 @@ action), `num_init_steps` (K_init), `p_init`, `noise_schedule` and `noise_shift`
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
@@ -19,7 +18,7 @@ from lerobot.optim.schedulers import (
 )
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from .rolling_scheduler import check_choice, check_schedule_and_target
+from .rolling_scheduler import check_choice, check_noise_shift, check_schedule_and_target
 
 LOSS_WEIGHTINGS = ("none", "min_snr")
 TRAINING_TIMES = ("uniform", "inference")
@@ -220,9 +219,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
                 f"`n_action_steps` ({self.n_action_steps}) cannot exceed the window `horizon` "
                 f"({self.horizon}): raise `horizon` or lower `n_action_steps`."
             )
-        if not (math.isfinite(self.noise_shift) and self.noise_shift > 0):
-            raise ValueError(f"`noise_shift` must be a finite number > 0 (1 leaves the noise schedule as it "
-                             f"is), got {self.noise_shift}.")
+        check_noise_shift(self.noise_shift)
         if not 0.0 <= self.p_init <= 1.0:
             raise ValueError(f"`p_init` is a probability and must lie in [0, 1], got {self.p_init}.")
         if self.dim_model % self.n_heads != 0:

@@ -36,6 +36,13 @@ def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
         raise ValueError(f"`{name}` must be one of {choices}, got {value!r}.")
 
 
+def check_noise_shift(noise_shift: float) -> None:
+    """One message for a shift that would not give a noise schedule (the policy's config uses it too)."""
+    if not (math.isfinite(noise_shift) and noise_shift > 0):
+        raise ValueError(f"`noise_shift` must be a finite number > 0 (1 leaves the noise schedule as it is), "
+                         f"got {noise_shift}.")
+
+
 def check_schedule_and_target(noise_schedule: str, prediction_type: str) -> None:
     """Refuse the pairs that cannot give a clean estimate everywhere on [0, 1]."""
     check_choice("noise_schedule", noise_schedule, NOISE_SCHEDULES)
@@ -111,8 +118,7 @@ class RollingDiffusionScheduler:
     ) -> None:
         if window_size < 1:
             raise ValueError(f"window_size must be >= 1, got {window_size}.")
-        if not (math.isfinite(noise_shift) and noise_shift > 0):
-            raise ValueError(f"noise_shift must be a finite number > 0, got {noise_shift}.")
+        check_noise_shift(noise_shift)
         self.noise_shift = float(noise_shift)
         check_schedule_and_target(noise_schedule, prediction_type)
         self.window_size = window_size
