@@ -19,7 +19,7 @@ timestamps of `lerobot-train`'s own log lines.
 It resumes: run the same command again after a stop and a policy whose training did not finish goes on
 from its last checkpoint (`--resume=true`); evaluations already made are reused. Writes
 `learning_curve.json` and `learning_curve.png` (avg_max_reward and pc_success against training minutes
-and against steps; bars: spread over seeds) under outputs/learning_curve/<variant>/.
+and against steps; bars: spread over seeds, crosses: each seed) under outputs/learning_curve/<variant>/.
 
 Run nothing else heavy beside it: on a 2-core machine two torch jobs slow each other several-fold.
 """
@@ -69,6 +69,7 @@ POLICIES = {
 # RDP recipe fields a curve's label names when a run sets them otherwise than the shipped config.
 RDP_RECIPE_FIELDS = ("loss_weighting", "noise_shift", "training_times", "p_init", "prediction_type",
                      "noise_schedule", "horizon", "n_obs_steps")
+DEFAULT_SEED = 1000  # every curve trains on this seed unless --seed says otherwise
 CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
 
 
@@ -280,6 +281,8 @@ def run_settings(run_dir: Path, plan: dict, variant: str) -> str:
     parts = [f"lr {pol.get('optimizer_lr', '?'):g}",
              f"{cfg['num_workers']} worker{'s' * (cfg['num_workers'] != 1)}, "
              f"{threads or 'default'} thread{'s' * (threads != 1)}"]
+    if cfg.get("seed", DEFAULT_SEED) != DEFAULT_SEED:  # two runs that differ only in seed stay two curves
+        parts.append(f"training seed {cfg['seed']}")
     sched = cfg.get("scheduler") or {}
     kind = sched.get("type", "cosine_annealing_with_warmup")
     # The cosine with warm-up (RDP's default, and DP's diffusers preset) goes unnamed; any other is named.
@@ -319,16 +322,19 @@ def plot(report: dict, path: Path) -> None:
             for row, (key, name) in enumerate((("avg_max_reward", "avg_max_reward"), ("pc_success",
                                                                                       "pc_success (%)"))):
                 ax = axes[row, col]
-                ax.errorbar(x, [p[key] for p in points], yerr=[p[f"{key}_std"] for p in points], marker="o",
-                            capsize=3, label=label)
+                bars = ax.errorbar(x, [p[key] for p in points], yerr=[p[f"{key}_std"] for p in points],
+                                   marker="o", capsize=3, label=label)
+                seeds = [(xi, s[key]) for xi, p in zip(x, points) for s in p.get("per_seed", [])]
+                if seeds:  # each eval seed's own score, so a mean of two is never read as one
+                    ax.scatter(*zip(*seeds), s=14, marker="x", color=bars[0].get_color(), alpha=0.7)
                 ax.set_ylabel(name)
                 ax.set_xlabel("training minutes" if xkey == "minutes" else "training steps")
                 ax.grid(alpha=0.3)
     handles, labels = axes[0, 0].get_legend_handles_labels()  # below the plots, where it hides no point
     fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8)
     fig.suptitle(f"Push-T {report['variant']}: lerobot-train + lerobot-eval, {report['episodes']} episodes x "
-                 f"seeds "
-                 f"{report['eval_seeds']} ({report['machine']})", fontsize=10)
+                 f"seeds {report['eval_seeds']} ({report['machine']}); dots: the mean, bars: the spread, "
+                 f"x: each seed", fontsize=10)
     fig.tight_layout(rect=(0, 0.03 * (1 + (len(labels) + 1) // 2), 1, 1))
     fig.savefig(path, dpi=110, bbox_inches="tight")  # a long label stays inside the picture
 
@@ -350,7 +356,7 @@ def main() -> None:
                    help="lerobot-train's data loader workers, every policy")
     p.add_argument("--train-threads", type=int, default=1,
                    help="torch threads of every policy's training process (0: torch's default)")
-    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[1000, 2000])
     p.add_argument("--rdp-arg", action="append", default=[], metavar="ARG",

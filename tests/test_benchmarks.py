@@ -109,6 +109,9 @@ def test_learning_curve_label_names_what_a_run_changed_in_the_recipe(tmp_path):
     assert f"loss_weighting {other}" in label and "noise_shift" not in label  # 1.0 is the default
     saved.write_text(json.dumps(shipped))
     assert "loss_weighting" not in run_settings(tmp_path, {"train_threads": 1}, "keypoints")
+    assert "seed" not in run_settings(tmp_path, {"train_threads": 1}, "keypoints")  # the default seed
+    saved.write_text(json.dumps({**shipped, "seed": 2000}))
+    assert "training seed 2000" in run_settings(tmp_path, {"train_threads": 1}, "keypoints")
 
 
 @pytest.mark.slow
