@@ -324,9 +324,10 @@ def plot(report: dict, path: Path) -> None:
                 ax = axes[row, col]
                 bars = ax.errorbar(x, [p[key] for p in points], yerr=[p[f"{key}_std"] for p in points],
                                    marker="o", capsize=3, label=label)
-                seeds = [(xi, s[key]) for xi, p in zip(x, points) for s in p.get("per_seed", [])]
+                seeds = [(p[xkey], s[key]) for p in points for s in p.get("per_seed", [])]
                 if seeds:  # each eval seed's own score, so a mean of two is never read as one
-                    ax.scatter(*zip(*seeds), s=14, marker="x", color=bars[0].get_color(), alpha=0.7)
+                    ax.scatter([sx for sx, _ in seeds], [sy for _, sy in seeds], s=14, marker="x",
+                               color=bars[0].get_color(), alpha=0.7)
                 ax.set_ylabel(name)
                 ax.set_xlabel("training minutes" if xkey == "minutes" else "training steps")
                 ax.grid(alpha=0.3)
