@@ -70,6 +70,16 @@ def score(pt: dict, args: argparse.Namespace, out: Path) -> dict:
             "pc_success": float(np.mean([o["pc_success"] for o in per_seed])), "per_seed": per_seed}
 
 
+def training_of(ckpt: Path) -> dict:
+    """How long the checkpoint trained: its step (from ``checkpoints/<step>/pretrained_model``) and the
+    run's planned steps and lr (``train_config.json``), so a frontier says how its two policies compare
+    in training, not only in inference."""
+    step = int(ckpt.parent.name) if ckpt.parent.name.isdigit() else None
+    saved = ckpt / "train_config.json"
+    cfg = json.loads(saved.read_text()) if saved.is_file() else {}
+    return {"step": step, "planned_steps": cfg.get("steps"), "lr": cfg.get("policy", {}).get("optimizer_lr")}
+
+
 def load_with(pt: dict):
     """The checkpoint's policy with the point's inference setting, in eval mode."""
     from lerobot.configs.policies import PreTrainedConfig
@@ -103,9 +113,11 @@ def plot(report: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for policy, marker in (("RDP", "o"), ("DP", "s")):
         rows = [r for r in report["points"] if r["policy"] == policy]
+        step = report.get("training", {}).get(policy, {}).get("step")
+        label = f"{policy} ({step:,} training steps)" if step else policy
         for ax, key, name in ((axes[0], "avg_max_reward", "avg_max_reward"), (axes[1], "pc_success",
                                                                               "pc_success (%)")):
-            ax.plot([r["p99_ms"] for r in rows], [r[key] for r in rows], marker=marker, label=policy)
+            ax.plot([r["p99_ms"] for r in rows], [r[key] for r in rows], marker=marker, label=label)
             for r in rows:
                 ax.annotate(r["label"].split()[-1], (r["p99_ms"], r[key]), textcoords="offset points",
                             xytext=(4, 4), fontsize=8)
@@ -154,6 +166,7 @@ def main() -> None:
     report = {"date": datetime.now().strftime("%Y-%m-%d"), "machine": machine_info(args.threads),
               "platform": platform.machine(), "episodes": args.episodes, "eval_seeds": args.eval_seeds,
               "rdp_checkpoint": str(args.rdp_checkpoint), "dp_checkpoint": str(args.dp_checkpoint),
+              "training": {"RDP": training_of(args.rdp_checkpoint), "DP": training_of(args.dp_checkpoint)},
               "calls": args.calls, "points": rows, "dp_points_better_and_faster_than_rdp_s1": dominating}
     (args.out_dir / "frontier.json").write_text(json.dumps(report, indent=2))
     plot(report, args.out_dir / "frontier.png")
@@ -163,6 +176,9 @@ def main() -> None:
           f"batch 1, {args.threads} threads, {args.calls} calls each")
     print(f"{'point':<14} {'avg_max_reward':>15} {'pc_success':>11} {'p50 ms':>9} {'p99 ms':>9} "
           f"{'p99 / RDP S=1':>14}")
+    for policy, trained in report["training"].items():
+        print(f"{policy} checkpoint: step {trained['step']} of {trained['planned_steps']}, "
+              f"lr {trained['lr']}")
     for r in rows:
         ratio = r["p99_ms"] / rdp1["p99_ms"] if rdp1 else float("nan")
         print(f"{r['label']:<14} {r['avg_max_reward']:>15.3f} {r['pc_success']:>10.1f}% {r['p50_ms']:>9.2f} "

@@ -168,3 +168,14 @@ def test_frontier_loads_each_point_with_its_inference_setting(tmp_path):
             assert policy.diffusion.num_inference_steps == pt["steps"]
         else:
             assert len(policy.model.scheduler.rolling_steps) == pt["steps"]
+
+
+def test_frontier_records_how_long_each_checkpoint_trained(tmp_path):
+    """The frontier's two checkpoints may differ in training; the report says by how much."""
+    from frontier import training_of  # benchmarks/, on sys.path
+
+    ckpt = tmp_path / "run" / "checkpoints" / "006504" / "pretrained_model"
+    ckpt.mkdir(parents=True)
+    (ckpt / "train_config.json").write_text(json.dumps({"steps": 13008, "policy": {"optimizer_lr": 1e-3}}))
+    assert training_of(ckpt) == {"step": 6504, "planned_steps": 13008, "lr": 1e-3}
+    assert training_of(tmp_path) == {"step": None, "planned_steps": None, "lr": None}  # not a run's folder
