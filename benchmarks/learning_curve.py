@@ -67,8 +67,8 @@ POLICIES = {
     "dp_chi": (lambda variant: DP_CHI_ARGS, "DP 256-512-1024"),
 }
 # RDP recipe fields a curve's label names when a run sets them otherwise than the shipped config.
-RDP_RECIPE_FIELDS = ("loss_weighting", "noise_shift", "training_times", "p_init", "prediction_type",
-                     "noise_schedule", "horizon", "n_obs_steps")
+RDP_RECIPE_FIELDS = ("loss_weighting", "min_snr_gamma", "noise_shift", "training_times", "p_init",
+                     "prediction_type", "noise_schedule", "horizon", "n_obs_steps")
 DEFAULT_SEED = 1000  # every curve trains on this seed unless --seed says otherwise
 CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
 

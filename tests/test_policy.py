@@ -165,6 +165,23 @@ def test_padding_and_clean_tokens_are_masked():
     assert loss.max() < 1.0
 
 
+@pytest.mark.parametrize("prediction", ["sample", "epsilon", "v_prediction"])
+@pytest.mark.parametrize("gamma", [5.0, 20.0])
+def test_min_snr_puts_its_capped_snr_on_the_clean_action_error(prediction, gamma):
+    """Whatever the target, ``min_snr`` makes a token's loss ``min(SNR, gamma)`` times its clean-action
+    error: the target's own error times the weight, divided by what that target's error is worth in
+    clean-action units (1 for a sample, SNR for epsilon, SNR + 1 for v)."""
+    schedule = "cosine" if prediction != "epsilon" else "squaredcos_cap_v2"
+    model = RollingDiffusionPolicy(small_config(loss_weighting="min_snr", min_snr_gamma=gamma,
+                                                prediction_type=prediction, noise_schedule=schedule)).model
+    tau = torch.linspace(0.05, 0.95, 19)[None]
+    alpha, sigma = model.scheduler.alpha_sigma(tau)
+    snr = alpha**2 / sigma**2
+    in_clean_units = {"sample": 1.0, "epsilon": snr, "v_prediction": snr + 1}[prediction]
+    torch.testing.assert_close(model._loss_weight(tau) * in_clean_units, snr.clamp(max=gamma))
+    assert (snr > gamma).any() and (snr < gamma).any()  # both sides of the cap are checked
+
+
 def test_training_at_inference_times_feeds_the_sampler_rows():
     """``training_times="inference"``: the denoiser is trained only on the time rows it is called with
     at inference."""

@@ -23,6 +23,8 @@ from lerobot_rdp import RollingDiffusionPolicy
         ({"noise_shift": 0.0}, "noise_shift"),
         ({"training_times": "discrete"}, "training_times"),
         ({"noise_shift": float("nan")}, "noise_shift"),
+        ({"min_snr_gamma": 0.0}, "min_snr_gamma"),
+        ({"min_snr_gamma": float("inf")}, "min_snr_gamma"),
         ({"scheduler_name": "linear"}, "scheduler_name"),
         ({"pretrained_backbone_weights": "ResNet18_Weights.IMAGENET1K_V1"}, "use_group_norm"),
     ],

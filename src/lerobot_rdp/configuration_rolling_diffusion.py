@@ -8,6 +8,7 @@ action), `num_init_steps` (K_init), `p_init`, `noise_schedule` and `noise_shift`
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
@@ -79,8 +80,11 @@ class RollingDiffusionConfig(PreTrainedConfig):
             ``num_inference_steps`` and ``num_init_steps``, so the network learns only noise patterns
             it meets at inference. Another ``S`` or ``K_init`` at inference is then outside what it
             was trained on.
-        loss_weighting: ``"none"`` (plain per-token MSE) or ``"min_snr"`` (weight ``min(SNR, 5)``
-            expressed for the chosen prediction target).
+        loss_weighting: ``"none"`` (plain per-token MSE) or ``"min_snr"`` (weight
+            ``min(SNR, min_snr_gamma)`` on the clean-action error, expressed for the chosen prediction
+            target).
+        min_snr_gamma: the cap of ``"min_snr"`` (Hang et al.'s gamma). A larger cap weights the window's
+            nearly clean front tokens, from which actions are emitted, more against its middle.
         do_mask_loss_for_padding: leave the padded actions past an episode's end out of the loss.
         num_noise_draws: independent (time, noise) draws per loaded window in one training step. On a
             CPU loading a sample costs more than the denoiser's pass on it, so extra draws add learning
@@ -163,6 +167,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     p_init: float = 0.1
     training_times: str = "uniform"
     loss_weighting: str = "none"
+    min_snr_gamma: float = 5.0
     do_mask_loss_for_padding: bool = True
     num_noise_draws: int = 1
 
@@ -228,6 +233,9 @@ class RollingDiffusionConfig(PreTrainedConfig):
             )
         check_schedule_and_target(self.noise_schedule, self.prediction_type)
         self._check_choice("loss_weighting", LOSS_WEIGHTINGS)
+        if not (math.isfinite(self.min_snr_gamma) and self.min_snr_gamma > 0):
+            raise ValueError(f"`min_snr_gamma` caps the SNR weight and must be finite and positive, got "
+                             f"{self.min_snr_gamma}.")
         self._check_choice("training_times", TRAINING_TIMES)
         self._check_choice("on_nonfinite_observation", NONFINITE_POLICIES)
         self._check_choice("feedforward_activation", FEEDFORWARD_ACTIVATIONS)

@@ -84,14 +84,16 @@ class RollingDiffusionModel(nn.Module):
         return loss, {"masked_fraction": 1.0 - mask.float().mean().item()}
 
     def _loss_weight(self, tau: Tensor) -> Tensor:
-        """Min-SNR-5 weighting (Hang et al.) expressed for the prediction target, or uniform."""
+        """Min-SNR weighting (Hang et al.), capped at ``min_snr_gamma``, expressed for the prediction
+        target, or uniform."""
         if self.config.loss_weighting == "none":
             return torch.ones_like(tau)
         alpha, sigma = self.scheduler.alpha_sigma(tau)
         snr = alpha**2 / sigma.clamp_min(1e-4) ** 2
-        # Min-SNR puts min(SNR, 5) on the clean-action MSE; each target's MSE is that times these.
+        # Min-SNR puts min(SNR, gamma) on the clean-action MSE; each target's MSE is that times these.
         per_target = {"sample": torch.ones_like(snr), "epsilon": snr, "v_prediction": snr + 1}
-        return snr.clamp(max=5.0) / per_target[self.config.prediction_type].clamp_min(1e-8)
+        capped = snr.clamp(max=self.config.min_snr_gamma)
+        return capped / per_target[self.config.prediction_type].clamp_min(1e-8)
 
     # ---------------------------------------------------------------------------------- inference
     def sweep(self, window: Tensor, cond: Tensor, init: bool) -> tuple[Tensor, Tensor]:
