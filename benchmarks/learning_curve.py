@@ -14,7 +14,9 @@ steps is set from the budget and its speed on this machine (measured by a short 
 in `<policy>_calibration.json`), so the learning-rate schedule ends with the budget, or by `--steps`.
 `--checkpoints` evenly spaced checkpoints are saved. Every checkpoint is evaluated with `lerobot-eval`
 (`--episodes` per seed for each of `--eval-seeds`). Training minutes of a checkpoint come from the
-timestamps of `lerobot-train`'s own log lines.
+timestamps of `lerobot-train`'s own log lines. The table also gives `pc_near_miss`, the share of
+episodes that failed with the T almost in place, which tells a policy that gets close from one that
+never gets there.
 
 It resumes: run the same command again after a stop and a policy whose training did not finish goes on
 from its last checkpoint (`--resume=true`); evaluations already made are reused. Writes
@@ -70,6 +72,9 @@ POLICIES = {
 RDP_RECIPE_FIELDS = ("loss_weighting", "min_snr_gamma", "noise_shift", "training_times", "p_init",
                      "prediction_type", "noise_schedule", "horizon", "n_obs_steps")
 DEFAULT_SEED = 1000  # every curve trains on this seed unless --seed says otherwise
+# An episode whose best reward reached this without success ended near the goal: Push-T's reward is the
+# T's coverage divided by 0.95, clipped at 1, so 0.9 is a coverage of 0.855 or more.
+NEAR_MISS_REWARD = 0.9
 CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
 
 
@@ -210,19 +215,35 @@ def evaluate(ckpt: Path, eval_root: Path, args: argparse.Namespace,
                 eval_root / f"seed{seed}_ep{args.episodes}.log")
             shutil.rmtree(eval_dir, ignore_errors=True)
             tmp.rename(eval_dir)
-        overall = json.loads(info.read_text())["overall"]
+        saved = json.loads(info.read_text())
+        overall = saved["overall"]
         per_seed.append({"seed": seed, "avg_max_reward": overall["avg_max_reward"],
-                         "pc_success": overall["pc_success"]})
+                         "pc_success": overall["pc_success"], "pc_near_miss": pc_near_miss(saved)})
     return summarise(per_seed)
+
+
+def pc_near_miss(eval_info: dict) -> float:
+    """The share of episodes that failed with the T almost in place: it tells a policy that gets close
+    but does not finish (success is the bottleneck) from one that never gets there (reward is)."""
+    rewards, successes = [], []
+    for task in eval_info["per_task"]:
+        rewards += task["metrics"]["max_rewards"]
+        successes += task["metrics"]["successes"]
+    if not rewards or len(rewards) != len(successes):
+        raise SystemExit(f"eval_info.json has {len(rewards)} max_rewards and {len(successes)} successes")
+    near = sum(r >= NEAR_MISS_REWARD and not ok for r, ok in zip(rewards, successes, strict=True))
+    return 100.0 * near / len(rewards)
 
 
 def summarise(per_seed: list[dict]) -> dict:
     """One checkpoint's score: the mean over eval seeds, and their spread for the plot's bars."""
     reward = [o["avg_max_reward"] for o in per_seed]
     success = [o["pc_success"] for o in per_seed]
-    return {"avg_max_reward": float(np.mean(reward)), "avg_max_reward_std": float(np.std(reward)),
-            "pc_success": float(np.mean(success)), "pc_success_std": float(np.std(success)),
-            "per_seed": per_seed}
+    summary = {"avg_max_reward": float(np.mean(reward)), "avg_max_reward_std": float(np.std(reward)),
+               "pc_success": float(np.mean(success)), "pc_success_std": float(np.std(success))}
+    if all("pc_near_miss" in o for o in per_seed):  # runs scored before it was recorded have none
+        summary["pc_near_miss"] = float(np.mean([o["pc_near_miss"] for o in per_seed]))
+    return {**summary, "per_seed": per_seed}
 
 
 def included_curves(path: Path, variant: str, episodes: int, seeds: list[int]) -> dict[str, list[dict]]:
@@ -409,11 +430,16 @@ def main() -> None:
     plot(report, out / "learning_curve.png")
 
     print(f"\nPush-T {args.variant}: {args.episodes} episodes x eval seeds {args.eval_seeds}")
-    print(f"{'policy':<62} {'step':>6} {'min':>6} {'avg_max_reward':>16} {'pc_success':>12}")
+    print(f"{'policy':<62} {'step':>6} {'min':>6} {'avg_max_reward':>16} {'pc_success':>12} "
+          f"{'pc_near_miss':>12}")
     for label, points in curves.items():
         for pt in points:
+            near = f"{pt['pc_near_miss']:>12.1f}" if "pc_near_miss" in pt else f"{'-':>12}"
             print(f"{label:<62} {pt['step']:>6} {pt['minutes']:>6.1f} {pt['avg_max_reward']:>9.3f} ± "
-                  f"{pt['avg_max_reward_std']:.3f} {pt['pc_success']:>6.1f} ± {pt['pc_success_std']:.1f}")
+                  f"{pt['avg_max_reward_std']:.3f} {pt['pc_success']:>6.1f} ± {pt['pc_success_std']:.1f} "
+                  f"{near}")
+    print(f"pc_near_miss: episodes that failed with a best reward of {NEAR_MISS_REWARD} or more (the T "
+          "almost in place)")
     print(f"\nwrote {out / 'learning_curve.json'} and {out / 'learning_curve.png'}")
 
 

@@ -83,6 +83,22 @@ def test_learning_curve_includes_another_run_on_this_runs_seeds_only(tmp_path):
             included_curves(path, variant, episodes, seeds)
 
 
+def test_learning_curve_counts_the_episodes_that_failed_near_the_goal():
+    """A failed episode whose best reward reached 0.9 is a near miss; a success or a far miss is not."""
+    from learning_curve import pc_near_miss, summarise  # benchmarks/, on sys.path
+
+    metrics = {"max_rewards": [1.0, 0.99, 0.9, 0.89, 0.2], "successes": [True, False, False, False, False]}
+    info = {"per_task": [{"task_group": "pusht", "task_id": 0, "metrics": metrics}]}
+    assert pc_near_miss(info) == pytest.approx(40.0)
+    with pytest.raises(SystemExit, match="max_rewards"):
+        pc_near_miss({"per_task": [{"metrics": {"max_rewards": [0.5], "successes": []}}]})
+    scored = [{"seed": 1, "avg_max_reward": 0.8, "pc_success": 20.0, "pc_near_miss": 40.0},
+              {"seed": 2, "avg_max_reward": 0.6, "pc_success": 10.0, "pc_near_miss": 20.0}]
+    assert summarise(scored)["pc_near_miss"] == pytest.approx(30.0)
+    older = [{k: v for k, v in o.items() if k != "pc_near_miss"} for o in scored]  # saved before it existed
+    assert "pc_near_miss" not in summarise([scored[0], older[1]])
+
+
 def test_learning_curve_keeps_an_included_curve_whose_label_this_run_uses():
     """Two runs one label describes (e.g. differing in a flag the label leaves out) are both kept."""
     from learning_curve import add_included  # benchmarks/, on sys.path
