@@ -42,7 +42,8 @@ from baselines import DP_ARGS, DP_CHI_ARGS
 from lerobot_rdp.configuration_rolling_diffusion import RollingDiffusionConfig
 from lerobot_rdp.pusht.lerobot_runs import (
     BIN,
-    eval_command,
+    NEAR_MISS_REWARD,
+    cached_eval,
     import_pusht_once,
     log_records,
     measure_seconds_per_step,
@@ -72,9 +73,6 @@ POLICIES = {
 RDP_RECIPE_FIELDS = ("loss_weighting", "min_snr_gamma", "noise_shift", "training_times", "p_init",
                      "prediction_type", "noise_schedule", "horizon", "n_obs_steps")
 DEFAULT_SEED = 1000  # every curve trains on this seed unless --seed says otherwise
-# An episode whose best reward reached this without success ended near the goal: Push-T's reward is the
-# T's coverage divided by 0.95, clipped at 1, so 0.9 is a coverage of 0.855 or more.
-NEAR_MISS_REWARD = 0.9
 CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
 
 
@@ -204,35 +202,9 @@ def raw_weights_checkpoint(ckpt: Path, dest: Path) -> Path:
 
 def evaluate(ckpt: Path, eval_root: Path, args: argparse.Namespace,
              eval_overrides: tuple[str, ...] = ()) -> dict:
-    per_seed = []
-    for seed in args.eval_seeds:
-        eval_dir = eval_root / f"seed{seed}_ep{args.episodes}"
-        info = eval_dir / "eval_info.json"
-        if not info.exists():
-            tmp = eval_dir.with_name(eval_dir.name + "_partial")
-            shutil.rmtree(tmp, ignore_errors=True)
-            run(eval_command(ckpt, args.variant, seed, args.episodes, tmp, *eval_overrides),
-                eval_root / f"seed{seed}_ep{args.episodes}.log")
-            shutil.rmtree(eval_dir, ignore_errors=True)
-            tmp.rename(eval_dir)
-        saved = json.loads(info.read_text())
-        overall = saved["overall"]
-        per_seed.append({"seed": seed, "avg_max_reward": overall["avg_max_reward"],
-                         "pc_success": overall["pc_success"], "pc_near_miss": pc_near_miss(saved)})
-    return summarise(per_seed)
-
-
-def pc_near_miss(eval_info: dict) -> float:
-    """The share of episodes that failed with the T almost in place: it tells a policy that gets close
-    but does not finish (success is the bottleneck) from one that never gets there (reward is)."""
-    rewards, successes = [], []
-    for task in eval_info["per_task"]:
-        rewards += task["metrics"]["max_rewards"]
-        successes += task["metrics"]["successes"]
-    if not rewards or len(rewards) != len(successes):
-        raise SystemExit(f"eval_info.json has {len(rewards)} max_rewards and {len(successes)} successes")
-    near = sum(r >= NEAR_MISS_REWARD and not ok for r, ok in zip(rewards, successes, strict=True))
-    return 100.0 * near / len(rewards)
+    return summarise([cached_eval(ckpt, args.variant, seed, args.episodes,
+                                  eval_root / f"seed{seed}_ep{args.episodes}", *eval_overrides)
+                      for seed in args.eval_seeds])
 
 
 def summarise(per_seed: list[dict]) -> dict:

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from baselines import DP_ARGS
 
-from lerobot_rdp.pusht.lerobot_runs import eval_command, import_pusht_once, run, train_command
+from lerobot_rdp.pusht.lerobot_runs import cached_eval, import_pusht_once, run, train_command
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -52,14 +52,8 @@ def train(name: str, policy_args: list[str], data: Path, args: argparse.Namespac
 
 def evaluate(ckpt: Path, tag: str, args: argparse.Namespace, out: Path, overrides: list[str] = (),
              seeds: list[int] | None = None) -> dict:
-    per_seed = []
-    for seed in seeds or args.eval_seeds:
-        eval_dir = out / "eval" / f"{tag}_seed{seed}"
-        info_path = eval_dir / "eval_info.json"
-        if not info_path.exists():
-            run(eval_command(ckpt, args.variant, seed, args.episodes, eval_dir, *overrides),
-                out / "eval" / f"{tag}_seed{seed}.log")
-        per_seed.append(json.loads(info_path.read_text())["overall"])
+    per_seed = [cached_eval(ckpt, args.variant, seed, args.episodes, out / "eval" / f"{tag}_seed{seed}",
+                            *overrides) for seed in seeds or args.eval_seeds]
     rewards = [o["avg_max_reward"] for o in per_seed]
     success = [o["pc_success"] for o in per_seed]
     return {"avg_max_reward": float(np.mean(rewards)), "avg_max_reward_std": float(np.std(rewards)),

@@ -85,7 +85,9 @@ def test_learning_curve_includes_another_run_on_this_runs_seeds_only(tmp_path):
 
 def test_learning_curve_counts_the_episodes_that_failed_near_the_goal():
     """A failed episode whose best reward reached 0.9 is a near miss; a success or a far miss is not."""
-    from learning_curve import pc_near_miss, summarise  # benchmarks/, on sys.path
+    from learning_curve import summarise  # benchmarks/, on sys.path
+
+    from lerobot_rdp.pusht.lerobot_runs import pc_near_miss
 
     metrics = {"max_rewards": [1.0, 0.99, 0.9, 0.89, 0.2], "successes": [True, False, False, False, False]}
     info = {"per_task": [{"task_group": "pusht", "task_id": 0, "metrics": metrics}]}
@@ -97,6 +99,30 @@ def test_learning_curve_counts_the_episodes_that_failed_near_the_goal():
     assert summarise(scored)["pc_near_miss"] == pytest.approx(30.0)
     older = [{k: v for k, v in o.items() if k != "pc_near_miss"} for o in scored]  # saved before it existed
     assert "pc_near_miss" not in summarise([scored[0], older[1]])
+
+
+def test_frontier_scores_a_point_from_its_cached_evaluations_with_near_misses(tmp_path):
+    """A finished evaluation is read, not run again (the checkpoint here does not exist, so running
+    lerobot-eval would fail); the point's scores are the means over seeds, near misses included."""
+    import argparse
+
+    from frontier import cache_dir, score  # benchmarks/, on sys.path
+
+    pt = {"policy": "DP", "label": "DP DDIM-10", "ckpt": tmp_path / "missing", "steps": 10, "overrides": []}
+    args = argparse.Namespace(eval_seeds=[1000, 2000], episodes=4)
+    for seed, rewards, successes in ((1000, [1.0, 0.95, 0.5, 0.2], [True, False, False, False]),
+                                     (2000, [1.0, 1.0, 0.92, 0.3], [True, True, False, False])):
+        done = cache_dir(tmp_path, pt) / f"seed{seed}_ep4"
+        done.mkdir(parents=True)
+        metrics = {"max_rewards": rewards, "successes": successes}
+        (done / "eval_info.json").write_text(json.dumps({
+            "per_task": [{"task_group": "pusht", "task_id": 0, "metrics": metrics}],
+            "overall": {"avg_max_reward": sum(rewards) / 4, "pc_success": 25.0 * sum(successes),
+                        "n_episodes": 4}}))
+    got = score(pt, args, tmp_path)
+    assert got["pc_success"] == pytest.approx(37.5) and got["pc_near_miss"] == pytest.approx(25.0)
+    assert got["avg_max_reward"] == pytest.approx((2.65 + 3.22) / 8)
+    assert [o["seed"] for o in got["per_seed"]] == [1000, 2000]
 
 
 def test_learning_curve_keeps_an_included_curve_whose_label_this_run_uses():

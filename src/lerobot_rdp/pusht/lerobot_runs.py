@@ -7,6 +7,7 @@ is given. Runs are offline (``HF_HUB_OFFLINE=1``) unless a Hub dataset is asked 
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -21,6 +22,9 @@ OBS_TYPE = {"keypoints": "environment_state_agent_pos", "image": "pixels_agent_p
 # A log record: its time and text. tqdm's bar shares lines with the records, so they are found anywhere.
 LOG_RECORD = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) (.*?)(?=INFO \d{4}-|$)")
 STEP_RECORD = re.compile(r"\bstep:(\d+) ")
+# An episode whose best reward reached this without success ended near the goal: Push-T's reward is the
+# T's coverage divided by 0.95, clipped at 1, so 0.9 is a coverage of 0.855 or more.
+NEAR_MISS_REWARD = 0.9
 
 
 def run_env(offline: bool = True, **extra: str) -> dict[str, str]:
@@ -91,6 +95,38 @@ def eval_command(checkpoint: Path, variant: str, seed: int, episodes: int, outpu
             f"--env.obs_type={OBS_TYPE[variant]}", f"--eval.n_episodes={episodes}", "--eval.batch_size=10",
             "--eval.use_async_envs=false", "--policy.device=cpu", f"--seed={seed}",
             f"--output_dir={output_dir}"]
+
+
+def cached_eval(checkpoint: Path, variant: str, seed: int, episodes: int, eval_dir: Path,
+                *overrides: str) -> dict:
+    """One seed's scores, from ``eval_dir/eval_info.json``, running ``lerobot-eval`` there first if it
+    has none. The run writes beside it and is moved in only when it finished, so an interrupted one is
+    redone rather than read; its log is ``eval_dir`` + ``.log``."""
+    info = eval_dir / "eval_info.json"
+    if not info.exists():
+        tmp = eval_dir.with_name(eval_dir.name + "_partial")
+        shutil.rmtree(tmp, ignore_errors=True)
+        run(eval_command(checkpoint, variant, seed, episodes, tmp, *overrides),
+            eval_dir.with_name(eval_dir.name + ".log"))
+        shutil.rmtree(eval_dir, ignore_errors=True)
+        tmp.rename(eval_dir)
+    saved = json.loads(info.read_text())
+    overall = saved["overall"]
+    return {"seed": seed, "avg_max_reward": overall["avg_max_reward"], "pc_success": overall["pc_success"],
+            "pc_near_miss": pc_near_miss(saved), "n_episodes": overall["n_episodes"]}
+
+
+def pc_near_miss(eval_info: dict) -> float:
+    """The share of episodes that failed with the T almost in place: it tells a policy that gets close
+    but does not finish (success is the bottleneck) from one that never gets there (reward is)."""
+    rewards, successes = [], []
+    for task in eval_info["per_task"]:
+        rewards += task["metrics"]["max_rewards"]
+        successes += task["metrics"]["successes"]
+    if not rewards or len(rewards) != len(successes):
+        raise SystemExit(f"eval_info.json has {len(rewards)} max_rewards and {len(successes)} successes")
+    near = sum(r >= NEAR_MISS_REWARD and not ok for r, ok in zip(rewards, successes, strict=True))
+    return 100.0 * near / len(rewards)
 
 
 def log_records(log: Path) -> list[tuple[datetime, str]]:
