@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from harness import interleaved, machine_info
 
-from lerobot_rdp.pusht.lerobot_runs import NEAR_MISS_REWARD, cached_eval
+from lerobot_rdp.pusht.lerobot_runs import FAR_MISS_REWARD, NEAR_MISS_REWARD, cached_eval
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -56,8 +56,8 @@ def score(pt: dict, args: argparse.Namespace, out: Path) -> dict:
     per_seed = [cached_eval(pt["ckpt"], "keypoints", seed, args.episodes,
                             cache_dir(out, pt) / f"seed{seed}_ep{args.episodes}", *pt["overrides"])
                 for seed in args.eval_seeds]
-    return {key: float(np.mean([o[key] for o in per_seed]))
-            for key in ("avg_max_reward", "pc_success", "pc_near_miss")} | {"per_seed": per_seed}
+    keys = ("avg_max_reward", "pc_success", "pc_near_miss", "pc_far_miss")
+    return {key: float(np.mean([o[key] for o in per_seed])) for key in keys} | {"per_seed": per_seed}
 
 
 def training_of(ckpt: Path) -> dict:
@@ -164,16 +164,18 @@ def main() -> None:
     print(f"\nPush-T keypoints, {args.episodes} episodes x seeds {args.eval_seeds}; latency per control "
           f"step, "
           f"batch 1, {args.threads} threads, {args.calls} calls each")
-    print(f"{'point':<14} {'avg_max_reward':>15} {'pc_success':>11} {'pc_near_miss':>13} {'p50 ms':>9} "
-          f"{'p99 ms':>9} {'p99 / RDP S=1':>14}")
+    print(f"{'point':<14} {'avg_max_reward':>15} {'pc_success':>11} {'pc_near_miss':>13} {'pc_far_miss':>12} "
+          f"{'p50 ms':>9} {'p99 ms':>9} {'p99 / RDP S=1':>14}")
     for policy, trained in report["training"].items():
         print(f"{policy} checkpoint: step {trained['step']} of {trained['planned_steps']}, "
               f"lr {trained['lr']}")
     for r in rows:
         ratio = r["p99_ms"] / rdp1["p99_ms"] if rdp1 else float("nan")
         print(f"{r['label']:<14} {r['avg_max_reward']:>15.3f} {r['pc_success']:>10.1f}% "
-              f"{r['pc_near_miss']:>12.1f}% {r['p50_ms']:>9.2f} {r['p99_ms']:>9.2f} {ratio:>13.1f}x")
-    print(f"pc_near_miss: episodes that failed with a best reward of {NEAR_MISS_REWARD} or more")
+              f"{r['pc_near_miss']:>12.1f}% {r['pc_far_miss']:>11.1f}% {r['p50_ms']:>9.2f} "
+              f"{r['p99_ms']:>9.2f} {ratio:>13.1f}x")
+    print(f"pc_near_miss: episodes that failed with a best reward of {NEAR_MISS_REWARD} or more; "
+          f"pc_far_miss: a best reward below {FAR_MISS_REWARD}")
     print(f"DP points both better and faster than RDP S=1: {dominating or 'none'}")
     print(f"wrote {args.out_dir / 'frontier.json'} and {args.out_dir / 'frontier.png'}")
 

@@ -15,8 +15,8 @@ in `<policy>_calibration.json`), so the learning-rate schedule ends with the bud
 `--checkpoints` evenly spaced checkpoints are saved. Every checkpoint is evaluated with `lerobot-eval`
 (`--episodes` per seed for each of `--eval-seeds`). Training minutes of a checkpoint come from the
 timestamps of `lerobot-train`'s own log lines. The table also gives `pc_near_miss`, the share of
-episodes that failed with the T almost in place, which tells a policy that gets close from one that
-never gets there.
+episodes that failed with the T almost in place, and `pc_far_miss`, those whose T never got near its
+place, which tell a policy that gets close from one that sometimes never gets going.
 
 It resumes: run the same command again after a stop and a policy whose training did not finish goes on
 from its last checkpoint (`--resume=true`); evaluations already made are reused. Writes
@@ -42,6 +42,7 @@ from baselines import DP_ARGS, DP_CHI_ARGS
 from lerobot_rdp.configuration_rolling_diffusion import RollingDiffusionConfig
 from lerobot_rdp.pusht.lerobot_runs import (
     BIN,
+    FAR_MISS_REWARD,
     NEAR_MISS_REWARD,
     cached_eval,
     import_pusht_once,
@@ -213,8 +214,9 @@ def summarise(per_seed: list[dict]) -> dict:
     success = [o["pc_success"] for o in per_seed]
     summary = {"avg_max_reward": float(np.mean(reward)), "avg_max_reward_std": float(np.std(reward)),
                "pc_success": float(np.mean(success)), "pc_success_std": float(np.std(success))}
-    if all("pc_near_miss" in o for o in per_seed):  # runs scored before it was recorded have none
-        summary["pc_near_miss"] = float(np.mean([o["pc_near_miss"] for o in per_seed]))
+    for key in ("pc_near_miss", "pc_far_miss"):
+        if all(key in o for o in per_seed):  # runs scored before it was recorded have none
+            summary[key] = float(np.mean([o[key] for o in per_seed]))
     return {**summary, "per_seed": per_seed}
 
 
@@ -403,15 +405,16 @@ def main() -> None:
 
     print(f"\nPush-T {args.variant}: {args.episodes} episodes x eval seeds {args.eval_seeds}")
     print(f"{'policy':<62} {'step':>6} {'min':>6} {'avg_max_reward':>16} {'pc_success':>12} "
-          f"{'pc_near_miss':>12}")
+          f"{'pc_near_miss':>12} {'pc_far_miss':>11}")
     for label, points in curves.items():
         for pt in points:
-            near = f"{pt['pc_near_miss']:>12.1f}" if "pc_near_miss" in pt else f"{'-':>12}"
+            misses = " ".join(f"{pt[key]:>{width}.1f}" if key in pt else f"{'-':>{width}}"
+                              for key, width in (("pc_near_miss", 12), ("pc_far_miss", 11)))
             print(f"{label:<62} {pt['step']:>6} {pt['minutes']:>6.1f} {pt['avg_max_reward']:>9.3f} ± "
                   f"{pt['avg_max_reward_std']:.3f} {pt['pc_success']:>6.1f} ± {pt['pc_success_std']:.1f} "
-                  f"{near}")
+                  f"{misses}")
     print(f"pc_near_miss: episodes that failed with a best reward of {NEAR_MISS_REWARD} or more (the T "
-          "almost in place)")
+          f"almost in place); pc_far_miss: a best reward below {FAR_MISS_REWARD}")
     print(f"\nwrote {out / 'learning_curve.json'} and {out / 'learning_curve.png'}")
 
 

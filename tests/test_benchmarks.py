@@ -83,22 +83,26 @@ def test_learning_curve_includes_another_run_on_this_runs_seeds_only(tmp_path):
             included_curves(path, variant, episodes, seeds)
 
 
-def test_learning_curve_counts_the_episodes_that_failed_near_the_goal():
-    """A failed episode whose best reward reached 0.9 is a near miss; a success or a far miss is not."""
+def test_learning_curve_counts_the_episodes_that_failed_near_and_far_from_the_goal():
+    """A failed episode whose best reward reached 0.9 is a near miss; one below 0.3 a far miss."""
     from learning_curve import summarise  # benchmarks/, on sys.path
 
-    from lerobot_rdp.pusht.lerobot_runs import pc_near_miss
+    from lerobot_rdp.pusht.lerobot_runs import misses
 
     metrics = {"max_rewards": [1.0, 0.99, 0.9, 0.89, 0.2], "successes": [True, False, False, False, False]}
     info = {"per_task": [{"task_group": "pusht", "task_id": 0, "metrics": metrics}]}
-    assert pc_near_miss(info) == pytest.approx(40.0)
+    assert misses(info) == {"pc_near_miss": pytest.approx(40.0), "pc_far_miss": pytest.approx(20.0)}
     with pytest.raises(SystemExit, match="max_rewards"):
-        pc_near_miss({"per_task": [{"metrics": {"max_rewards": [0.5], "successes": []}}]})
-    scored = [{"seed": 1, "avg_max_reward": 0.8, "pc_success": 20.0, "pc_near_miss": 40.0},
-              {"seed": 2, "avg_max_reward": 0.6, "pc_success": 10.0, "pc_near_miss": 20.0}]
+        misses({"per_task": [{"metrics": {"max_rewards": [0.5], "successes": []}}]})
+    scored = [{"seed": 1, "avg_max_reward": 0.8, "pc_success": 20.0, "pc_near_miss": 40.0,
+               "pc_far_miss": 0.0},
+              {"seed": 2, "avg_max_reward": 0.6, "pc_success": 10.0, "pc_near_miss": 20.0,
+               "pc_far_miss": 10.0}]
     assert summarise(scored)["pc_near_miss"] == pytest.approx(30.0)
-    older = [{k: v for k, v in o.items() if k != "pc_near_miss"} for o in scored]  # saved before it existed
+    assert summarise(scored)["pc_far_miss"] == pytest.approx(5.0)
+    older = [{k: v for k, v in o.items() if not k.endswith("_miss")} for o in scored]  # saved before
     assert "pc_near_miss" not in summarise([scored[0], older[1]])
+    assert "pc_far_miss" not in summarise([scored[0], older[1]])
 
 
 def test_frontier_scores_a_point_from_its_cached_evaluations_with_near_misses(tmp_path):
@@ -121,6 +125,7 @@ def test_frontier_scores_a_point_from_its_cached_evaluations_with_near_misses(tm
                         "n_episodes": 4}}))
     got = score(pt, args, tmp_path)
     assert got["pc_success"] == pytest.approx(37.5) and got["pc_near_miss"] == pytest.approx(25.0)
+    assert got["pc_far_miss"] == pytest.approx(12.5)
     assert got["avg_max_reward"] == pytest.approx((2.65 + 3.22) / 8)
     assert [o["seed"] for o in got["per_seed"]] == [1000, 2000]
 

@@ -25,6 +25,9 @@ STEP_RECORD = re.compile(r"\bstep:(\d+) ")
 # An episode whose best reward reached this without success ended near the goal: Push-T's reward is the
 # T's coverage divided by 0.95, clipped at 1, so 0.9 is a coverage of 0.855 or more.
 NEAR_MISS_REWARD = 0.9
+# An episode whose best reward stayed below this never got the T near its place: a far miss (on
+# Push-T, mostly an agent that stalls beside the T).
+FAR_MISS_REWARD = 0.3
 
 
 def run_env(offline: bool = True, **extra: str) -> dict[str, str]:
@@ -113,12 +116,13 @@ def cached_eval(checkpoint: Path, variant: str, seed: int, episodes: int, eval_d
     saved = json.loads(info.read_text())
     overall = saved["overall"]
     return {"seed": seed, "avg_max_reward": overall["avg_max_reward"], "pc_success": overall["pc_success"],
-            "pc_near_miss": pc_near_miss(saved), "n_episodes": overall["n_episodes"]}
+            **misses(saved), "n_episodes": overall["n_episodes"]}
 
 
-def pc_near_miss(eval_info: dict) -> float:
-    """The share of episodes that failed with the T almost in place: it tells a policy that gets close
-    but does not finish (success is the bottleneck) from one that never gets there (reward is)."""
+def misses(eval_info: dict) -> dict[str, float]:
+    """The shares of episodes that failed near the goal and far from it: they tell a policy that gets
+    close but does not finish (success is the bottleneck) from one that sometimes never gets going (the
+    mean reward hides which)."""
     rewards, successes = [], []
     for task in eval_info["per_task"]:
         rewards += task["metrics"]["max_rewards"]
@@ -126,7 +130,8 @@ def pc_near_miss(eval_info: dict) -> float:
     if not rewards or len(rewards) != len(successes):
         raise SystemExit(f"eval_info.json has {len(rewards)} max_rewards and {len(successes)} successes")
     near = sum(r >= NEAR_MISS_REWARD and not ok for r, ok in zip(rewards, successes, strict=True))
-    return 100.0 * near / len(rewards)
+    far = sum(r < FAR_MISS_REWARD for r in rewards)
+    return {"pc_near_miss": 100.0 * near / len(rewards), "pc_far_miss": 100.0 * far / len(rewards)}
 
 
 def log_records(log: Path) -> list[tuple[datetime, str]]:
