@@ -148,12 +148,14 @@ def test_learning_curve_label_names_what_a_run_changed_in_the_recipe(tmp_path):
 
     shipped = json.loads(rdp_config("keypoints").read_text())
     other = "none" if shipped["policy"].get("loss_weighting") == "min_snr" else "min_snr"
-    cfg = {**shipped, "policy": {**shipped["policy"], "loss_weighting": other, "noise_shift": 1.0}}
+    cfg = {**shipped, "policy": {**shipped["policy"], "loss_weighting": other, "noise_shift": 1.0,
+                                 "dropout": 0.3}}
     saved = tmp_path / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     saved.parent.mkdir(parents=True)
     saved.write_text(json.dumps(cfg))
     label = run_settings(tmp_path, {"train_threads": 1}, "keypoints")
     assert f"loss_weighting {other}" in label and "noise_shift" not in label  # 1.0 is the default
+    assert "dropout 0.3" in label
     saved.write_text(json.dumps(shipped))
     assert "loss_weighting" not in run_settings(tmp_path, {"train_threads": 1}, "keypoints")
     assert "seed" not in run_settings(tmp_path, {"train_threads": 1}, "keypoints")  # the default seed

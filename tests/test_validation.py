@@ -18,6 +18,8 @@ from lerobot_rdp import RollingDiffusionPolicy
         ({"horizon": 4, "n_action_steps": 8}, "cannot exceed the window"),
         ({"p_init": 1.5}, "p_init"),
         ({"p_init": -0.1}, "p_init"),
+        ({"dropout": 1.0}, "dropout"),
+        ({"dropout": float("nan")}, "dropout"),
         ({"prediction_type": "epsilon"}, "alpha\\(1\\) = 0"),
         ({"noise_schedule": "linear"}, "noise_schedule"),
         ({"noise_shift": 0.0}, "noise_shift"),

@@ -225,6 +225,9 @@ class RollingDiffusionConfig(PreTrainedConfig):
                 f"({self.horizon}): raise `horizon` or lower `n_action_steps`."
             )
         check_noise_shift(self.noise_shift)
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"`dropout` is the denoiser's dropout probability and must lie in [0, 1), got "
+                             f"{self.dropout}.")
         if not 0.0 <= self.p_init <= 1.0:
             raise ValueError(f"`p_init` is a probability and must lie in [0, 1], got {self.p_init}.")
         if self.dim_model % self.n_heads != 0:
