@@ -92,7 +92,7 @@ def test_learning_curve_counts_the_episodes_that_failed_near_and_far_from_the_go
     metrics = {"max_rewards": [1.0, 0.99, 0.9, 0.89, 0.2], "successes": [True, False, False, False, False]}
     info = {"per_task": [{"task_group": "pusht", "task_id": 0, "metrics": metrics}]}
     assert misses(info) == {"pc_near_miss": pytest.approx(40.0), "pc_far_miss": pytest.approx(20.0)}
-    with pytest.raises(SystemExit, match="max_rewards"):
+    with pytest.raises(ValueError, match="max_rewards"):
         misses({"per_task": [{"metrics": {"max_rewards": [0.5], "successes": []}}]})
     scored = [{"seed": 1, "avg_max_reward": 0.8, "pc_success": 20.0, "pc_near_miss": 40.0,
                "pc_far_miss": 0.0},

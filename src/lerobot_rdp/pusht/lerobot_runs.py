@@ -1,5 +1,5 @@
-"""LeRobot's command lines on Push-T (import, ``lerobot-train``, ``lerobot-eval``) and running them:
-one copy, shared by the benchmarks and the demo.
+"""LeRobot's command lines on Push-T (import, ``lerobot-train``, ``lerobot-eval``), running them and
+reading their results: one copy, shared by the benchmarks and the demo.
 
 Each run prints its command line, as LeRobot's scripts do, and writes its output to a log file when one
 is given. Runs are offline (``HF_HUB_OFFLINE=1``) unless a Hub dataset is asked for.
@@ -25,8 +25,7 @@ STEP_RECORD = re.compile(r"\bstep:(\d+) ")
 # An episode whose best reward reached this without success ended near the goal: Push-T's reward is the
 # T's coverage divided by 0.95, clipped at 1, so 0.9 is a coverage of 0.855 or more.
 NEAR_MISS_REWARD = 0.9
-# An episode whose best reward stayed below this never got the T near its place: a far miss (on
-# Push-T, mostly an agent that stalls beside the T).
+# An episode whose best reward stayed below this never got the T near its place: a far miss.
 FAR_MISS_REWARD = 0.3
 
 
@@ -128,7 +127,8 @@ def misses(eval_info: dict) -> dict[str, float]:
         rewards += task["metrics"]["max_rewards"]
         successes += task["metrics"]["successes"]
     if not rewards or len(rewards) != len(successes):
-        raise SystemExit(f"eval_info.json has {len(rewards)} max_rewards and {len(successes)} successes")
+        raise ValueError(f"eval_info.json has {len(rewards)} max_rewards and {len(successes)} successes: "
+                         f"not a finished lerobot-eval of Push-T")
     near = sum(r >= NEAR_MISS_REWARD and not ok for r, ok in zip(rewards, successes, strict=True))
     far = sum(r < FAR_MISS_REWARD for r in rewards)
     return {"pc_near_miss": 100.0 * near / len(rewards), "pc_far_miss": 100.0 * far / len(rewards)}
