@@ -25,8 +25,12 @@ and with bias correction Cauchy-Schwarz gives ``|m_t| / sqrt(v_t) <= c_t = sqrt(
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
+import signal
+import socket
+import subprocess
 import sys
 from pathlib import Path
 
@@ -166,6 +170,36 @@ def test_resume_is_bit_exact_with_a_private_loader_rng(runs_private_rng):
 
 
 @pytest.mark.slow
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def launch_two_ranks(cmd_for_port, cwd: Path, out: Path, timeout: int = 240, tries: int = 2) -> str:
+    """Run a two-rank launch on a free port; its log. A gloo rendezvous on a loaded 2-core machine
+    can hang for good; such a try is killed with all its ranks and
+    retried on a new port, and a second hang fails the test."""
+    for attempt in range(1, tries + 1):
+        shutil.rmtree(out, ignore_errors=True)
+        env = dict(os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled")
+        cmd = cmd_for_port(free_port())
+        proc = subprocess.Popen([str(BIN / cmd[0]), *cmd[1:]], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        try:
+            log, _ = proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            log, _ = proc.communicate()
+            if attempt == tries:
+                pytest.fail(f"two-rank launch hung {tries} times; last log:\n{log[-4000:]}")
+            continue
+        if proc.returncode != 0:
+            pytest.fail(f"{' '.join(cmd)} failed ({proc.returncode}):\n{log[-8000:]}")
+        return log
+    raise AssertionError("unreachable")
+
+
 def test_accelerate_two_cpu_processes(synthetic_dataset, tmp_path):
     """Two-process DDP on CPU (gloo) trains and writes a checkpoint that loads.
 
@@ -177,12 +211,11 @@ def test_accelerate_two_cpu_processes(synthetic_dataset, tmp_path):
     shows that every parameter of the image policy gets a gradient (no unused encoder head).
     """
     out = tmp_path / "ddp"
-    cmd = ["accelerate", "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
-           "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", "29517",
-           str(BIN / "lerobot-train"), *COMMON, f"--dataset.root={synthetic_dataset}",
-           f"--output_dir={out}", "--steps=2", "--save_freq=2"]
-    proc = run_cli(cmd, cwd=tmp_path)
-    log = proc.stdout + proc.stderr
+    log = launch_two_ranks(lambda port: [
+        "accelerate", "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
+        "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", str(port),
+        str(BIN / "lerobot-train"), *COMMON, f"--dataset.root={synthetic_dataset}", f"--output_dir={out}",
+        "--steps=2", "--save_freq=2"], tmp_path, out)
     # 0.6.1: "4 x 2 = 8"; LeRobot main: "4 x 2 dp workers x 1 grad accum = 8"
     assert re.search(r"Effective batch size: 4 x 2( dp workers x 1 grad accum)? = 8", log)
     assert log.count("did not find any unused parameters in the forward pass") == 2  # one per rank
