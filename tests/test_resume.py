@@ -265,3 +265,14 @@ if __name__ == "__main__":  # python tests/test_resume.py <lerobot-train args>: 
     from lerobot.scripts.lerobot_train import main
 
     main()
+
+
+def test_a_hung_two_rank_launch_is_killed_retried_and_reported(tmp_path):
+    """The launcher's guard: a launch that never ends is killed (with its children) and retried, and a
+    second hang fails with its log instead of hanging the suite."""
+    ports = []
+    hang = lambda port: ports.append(port) or ["python", "-c", "print('started', flush=True); "  # noqa: E731
+                                                "import time; time.sleep(60)"]
+    with pytest.raises(pytest.fail.Exception, match="hung 2 times(.|\n)*started"):
+        launch_two_ranks(hang, tmp_path, tmp_path / "out", timeout=2)
+    assert len(ports) == 2
