@@ -25,10 +25,8 @@ and with bias correction Cauchy-Schwarz gives ``|m_t| / sqrt(v_t) <= c_t = sqrt(
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -169,7 +167,6 @@ def test_resume_is_bit_exact_with_a_private_loader_rng(runs_private_rng):
     assert all(torch.equal(opt_f[k], opt_r[k]) for k in opt_f)
 
 
-@pytest.mark.slow
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -177,29 +174,32 @@ def free_port() -> int:
 
 
 def launch_two_ranks(cmd_for_port, cwd: Path, out: Path, timeout: int = 240, tries: int = 2) -> str:
-    """Run a two-rank launch on a free port; its log. A gloo rendezvous on a loaded 2-core machine
-    can hang for good; such a try is killed with all its ranks and
-    retried on a new port, and a second hang fails the test."""
-    for attempt in range(1, tries + 1):
+    """Run a two-rank launch on a free port; its log. A gloo rendezvous on a loaded 2-core machine can
+    hang for good; such a try is killed with all its ranks (``run_cli``) and retried on a new port, and
+    a second hang fails the test."""
+    for _ in range(tries):
         shutil.rmtree(out, ignore_errors=True)
-        env = dict(os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled")
-        cmd = cmd_for_port(free_port())
-        proc = subprocess.Popen([str(BIN / cmd[0]), *cmd[1:]], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True, start_new_session=True)
         try:
-            log, _ = proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            log, _ = proc.communicate()
-            if attempt == tries:
-                pytest.fail(f"two-rank launch hung {tries} times; last log:\n{log[-4000:]}")
+            proc = run_cli(cmd_for_port(free_port()), cwd=cwd, timeout=timeout)
+        except subprocess.TimeoutExpired as hung:
+            log = (hung.output or "") + (hung.stderr or "")
             continue
-        if proc.returncode != 0:
-            pytest.fail(f"{' '.join(cmd)} failed ({proc.returncode}):\n{log[-8000:]}")
-        return log
-    raise AssertionError("unreachable")
+        return proc.stdout + proc.stderr
+    pytest.fail(f"two-rank launch hung {tries} times; last log:\n{log[-4000:]}")
 
 
+def test_a_hung_two_rank_launch_is_killed_retried_and_reported(tmp_path):
+    """The launcher's guard: a launch that never ends is killed (with its children) and retried, and a
+    second hang fails with its log instead of hanging the suite."""
+    ports = []
+    hang = lambda port: ports.append(port) or ["python", "-c", "print('started', flush=True); "  # noqa: E731
+                                                "import time; time.sleep(60)"]
+    with pytest.raises(pytest.fail.Exception, match="hung 2 times(.|\n)*started"):
+        launch_two_ranks(hang, tmp_path, tmp_path / "out", timeout=2)
+    assert len(ports) == 2
+
+
+@pytest.mark.slow
 def test_accelerate_two_cpu_processes(synthetic_dataset, tmp_path):
     """Two-process DDP on CPU (gloo) trains and writes a checkpoint that loads.
 
@@ -265,14 +265,3 @@ if __name__ == "__main__":  # python tests/test_resume.py <lerobot-train args>: 
     from lerobot.scripts.lerobot_train import main
 
     main()
-
-
-def test_a_hung_two_rank_launch_is_killed_retried_and_reported(tmp_path):
-    """The launcher's guard: a launch that never ends is killed (with its children) and retried, and a
-    second hang fails with its log instead of hanging the suite."""
-    ports = []
-    hang = lambda port: ports.append(port) or ["python", "-c", "print('started', flush=True); "  # noqa: E731
-                                                "import time; time.sleep(60)"]
-    with pytest.raises(pytest.fail.Exception, match="hung 2 times(.|\n)*started"):
-        launch_two_ranks(hang, tmp_path, tmp_path / "out", timeout=2)
-    assert len(ports) == 2
