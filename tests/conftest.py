@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -112,7 +113,8 @@ def run_cli(args: list[str], cwd: Path, timeout: int = 600) -> subprocess.Comple
     try:
         stdout, stderr = proc.communicate(timeout=timeout)
     except BaseException as err:
-        os.killpg(proc.pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):  # the whole group may have exited already
+            os.killpg(proc.pid, signal.SIGKILL)
         stdout, stderr = proc.communicate()
         if isinstance(err, subprocess.TimeoutExpired):
             raise subprocess.TimeoutExpired(cmd, timeout, output=stdout, stderr=stderr) from None
