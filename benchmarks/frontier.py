@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from harness import interleaved, machine_info
 
-from lerobot_rdp.pusht.lerobot_runs import FAR_MISS_REWARD, NEAR_MISS_REWARD, cached_eval
+from lerobot_rdp.pusht.lerobot_runs import FAR_MISS_REWARD, NEAR_MISS_REWARD, cached_eval, over_seeds
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -56,8 +56,7 @@ def score(pt: dict, args: argparse.Namespace, out: Path) -> dict:
     per_seed = [cached_eval(pt["ckpt"], "keypoints", seed, args.episodes,
                             cache_dir(out, pt) / f"seed{seed}_ep{args.episodes}", *pt["overrides"])
                 for seed in args.eval_seeds]
-    keys = ("avg_max_reward", "pc_success", "pc_near_miss", "pc_far_miss")
-    return {key: float(np.mean([o[key] for o in per_seed])) for key in keys} | {"per_seed": per_seed}
+    return over_seeds(per_seed) | {"per_seed": per_seed}
 
 
 def training_of(ckpt: Path) -> dict:

@@ -36,7 +36,6 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
-import numpy as np
 from baselines import DP_ARGS, DP_CHI_ARGS
 
 from lerobot_rdp.configuration_rolling_diffusion import RollingDiffusionConfig
@@ -48,6 +47,7 @@ from lerobot_rdp.pusht.lerobot_runs import (
     import_pusht_once,
     log_records,
     measure_seconds_per_step,
+    over_seeds,
     run,
     run_env,
     train_command,
@@ -210,15 +210,8 @@ def evaluate(ckpt: Path, eval_root: Path, args: argparse.Namespace,
 
 
 def summarise(per_seed: list[dict]) -> dict:
-    """One checkpoint's score: the mean over eval seeds, and their spread for the plot's bars."""
-    reward = [o["avg_max_reward"] for o in per_seed]
-    success = [o["pc_success"] for o in per_seed]
-    summary = {"avg_max_reward": float(np.mean(reward)), "avg_max_reward_std": float(np.std(reward)),
-               "pc_success": float(np.mean(success)), "pc_success_std": float(np.std(success))}
-    for key in ("pc_near_miss", "pc_far_miss"):
-        if all(key in o for o in per_seed):  # runs scored before it was recorded have none
-            summary[key] = float(np.mean([o[key] for o in per_seed]))
-    return {**summary, "per_seed": per_seed}
+    """One checkpoint's score: the mean over eval seeds, their spread for the plot's bars, each seed's."""
+    return {**over_seeds(per_seed), "per_seed": per_seed}
 
 
 def included_curves(path: Path, variant: str, episodes: int, seeds: list[int]) -> dict[str, list[dict]]:

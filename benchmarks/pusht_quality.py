@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from baselines import DP_ARGS
 
-from lerobot_rdp.pusht.lerobot_runs import cached_eval, import_pusht_once, run, train_command
+from lerobot_rdp.pusht.lerobot_runs import cached_eval, import_pusht_once, over_seeds, run, train_command
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -54,11 +54,7 @@ def evaluate(ckpt: Path, tag: str, args: argparse.Namespace, out: Path, override
              seeds: list[int] | None = None) -> dict:
     per_seed = [cached_eval(ckpt, args.variant, seed, args.episodes, out / "eval" / f"{tag}_seed{seed}",
                             *overrides) for seed in seeds or args.eval_seeds]
-    rewards = [o["avg_max_reward"] for o in per_seed]
-    success = [o["pc_success"] for o in per_seed]
-    return {"avg_max_reward": float(np.mean(rewards)), "avg_max_reward_std": float(np.std(rewards)),
-            "pc_success": float(np.mean(success)), "pc_success_std": float(np.std(success)),
-            "episodes": sum(o["n_episodes"] for o in per_seed)}
+    return {**over_seeds(per_seed), "episodes": sum(o["n_episodes"] for o in per_seed)}
 
 
 def plugin_code_hash() -> str:

@@ -30,6 +30,7 @@ from lerobot_rdp.pusht.lerobot_runs import (
     eval_command,
     import_pusht_once,
     measure_seconds_per_step,
+    over_seeds,
     run,
     run_env,
     train_command,
@@ -108,9 +109,9 @@ def evaluate(checkpoint: Path, eval_root: Path, seeds: list[int], episodes: int)
         out = eval_root / f"seed{seed}"
         run(eval_command(checkpoint, "keypoints", seed, episodes, out), env=demo_env())
         per_seed.append(json.loads((out / "eval_info.json").read_text())["overall"])
+    mean = over_seeds(per_seed)
     return {"n_episodes": sum(o["n_episodes"] for o in per_seed),
-            "avg_max_reward": round(float(np.mean([o["avg_max_reward"] for o in per_seed])), 3),
-            "pc_success": round(float(np.mean([o["pc_success"] for o in per_seed])), 1),
+            "avg_max_reward": round(mean["avg_max_reward"], 3), "pc_success": round(mean["pc_success"], 1),
             "per_seed": {s: (round(o["avg_max_reward"], 3), round(o["pc_success"], 1)) for s,
                          o in zip(seeds, per_seed, strict=True)}}
 

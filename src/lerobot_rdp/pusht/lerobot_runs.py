@@ -17,6 +17,8 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
+import numpy as np
+
 BIN = Path(sys.executable).parent  # the console scripts of this environment
 OBS_TYPE = {"keypoints": "environment_state_agent_pos", "image": "pixels_agent_pos"}
 # A log record: its time and text. tqdm's bar shares lines with the records, so they are found anywhere.
@@ -116,6 +118,20 @@ def cached_eval(checkpoint: Path, variant: str, seed: int, episodes: int, eval_d
     overall = saved["overall"]
     return {"seed": seed, "avg_max_reward": overall["avg_max_reward"], "pc_success": overall["pc_success"],
             **misses(saved), "n_episodes": overall["n_episodes"]}
+
+
+def over_seeds(per_seed: list[dict]) -> dict[str, float]:
+    """One checkpoint's scores over its eval seeds: the mean, and the spread of reward and success that
+    a plot's bars show. A miss share is given only where every seed recorded it (evaluations saved
+    before it was recorded have none), so a mean is never taken over some of the seeds."""
+    summary = {}
+    for key in ("avg_max_reward", "pc_success"):
+        values = [o[key] for o in per_seed]
+        summary |= {key: float(np.mean(values)), f"{key}_std": float(np.std(values))}
+    for key in ("pc_near_miss", "pc_far_miss"):
+        if all(key in o for o in per_seed):
+            summary[key] = float(np.mean([o[key] for o in per_seed]))
+    return summary
 
 
 def misses(eval_info: dict) -> dict[str, float]:
