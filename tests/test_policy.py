@@ -142,6 +142,23 @@ class ZeroDenoiser(StandInDenoiser):
         return torch.zeros_like(sample)
 
 
+def test_observation_noise_displaces_training_states_only():
+    """Training shifts each sample's low-dimensional observations by one offset for all its frames;
+    evaluation sees them as they are."""
+    encoder = RollingDiffusionPolicy(small_config(observation_noise_std=0.5)).model.obs_encoder
+    batch = training_batch(64)
+    clean = torch.cat([batch["observation.state"], batch["observation.environment_state"]], dim=-1)
+    encoder.eval()
+    assert torch.equal(encoder(batch), clean)
+    encoder.train()
+    offset = encoder(batch) - clean
+    assert offset.abs().min() > 0
+    torch.testing.assert_close(offset[:, 0], offset[:, 1])  # the frames' motion is kept
+    assert 0.4 < offset[:, 0].std().item() < 0.6
+    plain = RollingDiffusionPolicy(small_config()).model.obs_encoder.train()
+    assert torch.equal(plain(batch), clean)
+
+
 def test_padding_and_clean_tokens_are_masked():
     """With a denoiser that predicts 0 and sample prediction, the loss is the mean of ``a^2`` over
     the tokens that are neither padding nor already clean."""

@@ -20,6 +20,8 @@ from lerobot_rdp import RollingDiffusionPolicy
         ({"p_init": -0.1}, "p_init"),
         ({"dropout": 1.0}, "dropout"),
         ({"dropout": float("nan")}, "dropout"),
+        ({"observation_noise_std": -0.1}, "observation_noise_std"),
+        ({"observation_noise_std": float("inf")}, "observation_noise_std"),
         ({"prediction_type": "epsilon"}, "alpha\\(1\\) = 0"),
         ({"noise_schedule": "linear"}, "noise_schedule"),
         ({"noise_shift": 0.0}, "noise_shift"),

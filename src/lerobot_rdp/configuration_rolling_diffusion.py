@@ -86,6 +86,12 @@ class RollingDiffusionConfig(PreTrainedConfig):
         min_snr_gamma: the cap of ``"min_snr"`` (Hang et al.'s gamma). A larger cap weights the window's
             nearly clean front tokens, from which actions are emitted, more against its middle.
         do_mask_loss_for_padding: leave the padded actions past an episode's end out of the loss.
+        observation_noise_std: in training, Gaussian noise of this standard deviation is added to the
+            normalised ``observation.state`` and ``observation.environment_state`` (images are left
+            as they are), one draw per sample shared by its ``n_obs_steps`` frames, so the motion
+            between frames is kept. The policy then also learns the demonstrations' actions from
+            states near theirs, which it meets when its own rollout drifts off them. 0 (the default)
+            trains on the observations as they are; inference never adds noise.
         num_noise_draws: independent (time, noise) draws per loaded window in one training step. On a
             CPU loading a sample costs more than the denoiser's pass on it, so extra draws add learning
             at little cost per step.
@@ -170,6 +176,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     min_snr_gamma: float = 5.0
     do_mask_loss_for_padding: bool = True
     num_noise_draws: int = 1
+    observation_noise_std: float = 0.0
 
     # Exponential moving average of the weights (see Args).
     use_ema: bool = True
@@ -228,6 +235,9 @@ class RollingDiffusionConfig(PreTrainedConfig):
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"`dropout` is the denoiser's dropout probability and must lie in [0, 1), got "
                              f"{self.dropout}.")
+        if not (math.isfinite(self.observation_noise_std) and self.observation_noise_std >= 0):
+            raise ValueError(f"`observation_noise_std` is a standard deviation in normalised units and must "
+                             f"be finite and >= 0, got {self.observation_noise_std}.")
         if not 0.0 <= self.p_init <= 1.0:
             raise ValueError(f"`p_init` is a probability and must lie in [0, 1], got {self.p_init}.")
         if self.dim_model % self.n_heads != 0:

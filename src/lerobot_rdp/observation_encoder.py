@@ -23,6 +23,7 @@ class RollingObservationEncoder(nn.Module):
         self.image_keys = list(config.image_features)
         self.use_state = config.robot_state_feature is not None
         self.use_env_state = config.env_state_feature is not None
+        self.observation_noise_std = config.observation_noise_std
         self.feature_dim = 0
         if self.use_state:
             self.feature_dim += config.robot_state_feature.shape[0]
@@ -48,7 +49,7 @@ class RollingObservationEncoder(nn.Module):
         output ``(*lead, feature_dim)``."""
         feats = []
         if self.use_state:
-            feats.append(batch[OBS_STATE])
+            feats.append(self._augment(batch[OBS_STATE]))
         if self.image_keys:
             lead = batch[self.image_keys[0]].shape[:-3]
             images = [batch[k].flatten(0, len(lead) - 1) for k in self.image_keys]
@@ -60,5 +61,13 @@ class RollingObservationEncoder(nn.Module):
                 img = self.rgb_encoder[0](torch.cat(images)).chunk(len(images))
             feats.append(torch.cat(img, dim=-1).unflatten(0, lead))
         if self.use_env_state:
-            feats.append(batch[OBS_ENV_STATE])
+            feats.append(self._augment(batch[OBS_ENV_STATE]))
         return torch.cat(feats, dim=-1)
+
+    def _augment(self, x: Tensor) -> Tensor:
+        """Training only: one offset per sample (``x``'s first dim), the same for each of its frames, so
+        the state looks displaced while its motion between frames stays as recorded."""
+        if not self.training or self.observation_noise_std == 0:
+            return x
+        shape = (x.shape[0], *([1] * (x.ndim - 2)), x.shape[-1])
+        return x + self.observation_noise_std * torch.randn(shape, device=x.device, dtype=x.dtype)
