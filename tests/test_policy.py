@@ -254,6 +254,18 @@ def test_learning_rate_schedules(name):
                                                       b in itertools.pairwise(after)) and after[-1] < 0.01
 
 
+@pytest.mark.parametrize(("name", "want"), [("adam", 0.9), ("adamw", 0.95)])
+def test_optimizer_presets_apply_weight_decay_their_own_way(name, want):
+    """With no loss gradient, Adam's L2 decay is a gradient that its scaling turns into a full ``lr`` step;
+    AdamW's decoupled decay shrinks the weight by ``lr * weight_decay``."""
+    weight = torch.ones(1, requires_grad=True)
+    cfg = small_config(optimizer_name=name, optimizer_lr=0.1, optimizer_weight_decay=0.5)
+    opt = cfg.get_optimizer_preset().build([weight])
+    weight.grad = torch.zeros(1)
+    opt.step()
+    assert weight.item() == pytest.approx(want)
+
+
 def test_drop_queued_actions_reruns_the_init_phase_on_the_kept_history():
     """LeRobot main's ``lerobot-rollout --interactive`` drops queued actions on a new instruction: for
     RDP that is the rolling window. The next call re-runs the init phase; the observation history and

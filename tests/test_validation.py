@@ -30,6 +30,9 @@ from lerobot_rdp import RollingDiffusionPolicy
         ({"min_snr_gamma": 0.0}, "min_snr_gamma"),
         ({"min_snr_gamma": float("inf")}, "min_snr_gamma"),
         ({"scheduler_name": "linear"}, "scheduler_name"),
+        ({"optimizer_name": "sgd"}, "optimizer_name"),
+        ({"optimizer_weight_decay": -1e-3}, "optimizer_weight_decay"),
+        ({"optimizer_weight_decay": float("nan")}, "optimizer_weight_decay"),
         ({"pretrained_backbone_weights": "ResNet18_Weights.IMAGENET1K_V1"}, "use_group_norm"),
     ],
 )

@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
-from lerobot.optim import AdamConfig
+from lerobot.optim import AdamConfig, AdamWConfig
 from lerobot.optim.schedulers import (
     ConstantWithWarmupSchedulerConfig,
     CosineAnnealingWithWarmupSchedulerConfig,
@@ -25,6 +25,7 @@ LOSS_WEIGHTINGS = ("none", "min_snr")
 TRAINING_TIMES = ("uniform", "inference")
 NONFINITE_POLICIES = ("raise", "hold")
 SCHEDULERS = ("cosine", "constant")  # after the linear warm-up
+OPTIMIZERS = ("adam", "adamw")
 FEEDFORWARD_ACTIVATIONS = ("gelu", "relu")  # the two nn.TransformerEncoderLayer runs through its fused op
 
 
@@ -117,8 +118,12 @@ class RollingDiffusionConfig(PreTrainedConfig):
             floating-point operation on them through a slow microcode path, so steps slow down as
             training goes on (benchmarks/subnormal_step.py). The CPU flag is per thread: it covers the
             calling thread and the threads started after it. Inference is left as it is.
-        optimizer_lr, optimizer_betas, optimizer_eps, optimizer_weight_decay: the Adam preset
-            (LeRobot's ``AdamConfig``, as its DiffusionPolicy's).
+        optimizer_name: ``"adam"``, LeRobot's ``AdamConfig`` as its DiffusionPolicy uses, where
+            ``optimizer_weight_decay`` is an L2 term in the gradient, or ``"adamw"``, its ``AdamWConfig``
+            (the paper's optimizer), where the decay shrinks the weights by ``lr * weight_decay`` a step,
+            apart from Adam's per-weight scaling.
+        optimizer_lr, optimizer_betas, optimizer_eps, optimizer_weight_decay: the optimizer preset's
+            settings.
         scheduler_name: the learning rate after the linear warm-up of ``scheduler_warmup_steps``:
             ``"cosine"`` down to zero at the last step, or ``"constant"`` at ``optimizer_lr``.
         scheduler_warmup_steps: steps of the linear warm-up from zero to ``optimizer_lr``.
@@ -191,6 +196,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     flush_denormal: bool = True
 
     # Training presets.
+    optimizer_name: str = "adam"
     optimizer_lr: float = 1e-4
     optimizer_betas: tuple[float, float] = (0.95, 0.999)
     optimizer_eps: float = 1e-8
@@ -253,6 +259,10 @@ class RollingDiffusionConfig(PreTrainedConfig):
         self._check_choice("on_nonfinite_observation", NONFINITE_POLICIES)
         self._check_choice("feedforward_activation", FEEDFORWARD_ACTIVATIONS)
         self._check_choice("scheduler_name", SCHEDULERS)
+        self._check_choice("optimizer_name", OPTIMIZERS)
+        if not (math.isfinite(self.optimizer_weight_decay) and self.optimizer_weight_decay >= 0):
+            raise ValueError(f"`optimizer_weight_decay` must be finite and >= 0, got "
+                             f"{self.optimizer_weight_decay}.")
         if not self.vision_backbone.startswith("resnet"):
             raise ValueError(f"`vision_backbone` must be a torchvision ResNet, got {self.vision_backbone!r}.")
         if self.use_group_norm and self.pretrained_backbone_weights:
@@ -281,8 +291,9 @@ class RollingDiffusionConfig(PreTrainedConfig):
         check_choice(name, getattr(self, name), choices)
 
     # --------------------------------------------------------------------------------- LeRobot API
-    def get_optimizer_preset(self) -> AdamConfig:
-        return AdamConfig(
+    def get_optimizer_preset(self) -> AdamConfig | AdamWConfig:
+        optimizer = AdamWConfig if self.optimizer_name == "adamw" else AdamConfig
+        return optimizer(
             lr=self.optimizer_lr,
             betas=self.optimizer_betas,
             eps=self.optimizer_eps,
