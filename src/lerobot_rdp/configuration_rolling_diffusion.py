@@ -241,9 +241,8 @@ class RollingDiffusionConfig(PreTrainedConfig):
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"`dropout` is the denoiser's dropout probability and must lie in [0, 1), got "
                              f"{self.dropout}.")
-        if not (math.isfinite(self.observation_noise_std) and self.observation_noise_std >= 0):
-            raise ValueError(f"`observation_noise_std` is a standard deviation in normalised units and must "
-                             f"be finite and >= 0, got {self.observation_noise_std}.")
+        self._check_finite_nonnegative("observation_noise_std",
+                                       "is a standard deviation in normalised units and ")
         if not 0.0 <= self.p_init <= 1.0:
             raise ValueError(f"`p_init` is a probability and must lie in [0, 1], got {self.p_init}.")
         if self.dim_model % self.n_heads != 0:
@@ -260,9 +259,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
         self._check_choice("feedforward_activation", FEEDFORWARD_ACTIVATIONS)
         self._check_choice("scheduler_name", SCHEDULERS)
         self._check_choice("optimizer_name", OPTIMIZERS)
-        if not (math.isfinite(self.optimizer_weight_decay) and self.optimizer_weight_decay >= 0):
-            raise ValueError(f"`optimizer_weight_decay` must be finite and >= 0, got "
-                             f"{self.optimizer_weight_decay}.")
+        self._check_finite_nonnegative("optimizer_weight_decay")
         if not self.vision_backbone.startswith("resnet"):
             raise ValueError(f"`vision_backbone` must be a torchvision ResNet, got {self.vision_backbone!r}.")
         if self.use_group_norm and self.pretrained_backbone_weights:
@@ -286,6 +283,11 @@ class RollingDiffusionConfig(PreTrainedConfig):
         for name in names:
             if getattr(self, name) < 1:
                 raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
+
+    def _check_finite_nonnegative(self, name: str, meaning: str = "") -> None:
+        value = getattr(self, name)
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"`{name}` {meaning}must be finite and >= 0, got {value}.")
 
     def _check_choice(self, name: str, choices: tuple[str, ...]) -> None:
         check_choice(name, getattr(self, name), choices)
