@@ -228,3 +228,38 @@ def test_frontier_records_how_long_each_checkpoint_trained(tmp_path):
     (ckpt / "train_config.json").write_text(json.dumps({"steps": 13008, "policy": {"optimizer_lr": 1e-3}}))
     assert training_of(ckpt) == {"step": 6504, "planned_steps": 13008, "lr": 1e-3}
     assert training_of(tmp_path) == {"step": None, "planned_steps": None, "lr": None}  # not a run's folder
+
+
+def test_stall_probe_replans_a_policy_at_rest_and_counts_its_cost(tmp_path):
+    """A policy whose weights are all zero emits one action forever: the probe sees it at rest after
+    ``still_steps`` steps, and its re-plan arm drops the window every ``still_steps`` steps after that,
+    each re-plan costing an init phase; the unchanged arm never re-plans."""
+    import numpy as np
+    from conftest import keypoint_features, small_config
+    from lerobot.policies.factory import make_pre_post_processors
+    from rollout import LoadedPolicy, make_pusht_env
+    from stall_probe import is_still, play, summarise  # benchmarks/, on sys.path
+    from test_export import stats_for
+
+    from lerobot_rdp import RollingDiffusionPolicy
+
+    assert not is_still([np.zeros(2)] * 4, still_steps=5, still_px=1.0)  # too few actions yet
+    assert is_still([np.zeros(2)] * 4 + [np.full(2, 0.5)], still_steps=5, still_px=1.0)
+    assert not is_still([np.zeros(2)] * 4 + [np.full(2, 2.0)], still_steps=5, still_px=1.0)
+
+    policy = RollingDiffusionPolicy(small_config())
+    for p in policy.parameters():
+        p.data.zero_()
+    policy.save_pretrained(tmp_path)
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=stats_for(keypoint_features()))
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    loaded = LoadedPolicy.from_checkpoint(tmp_path)
+    env = make_pusht_env(loaded.policy)
+    kept = play(loaded, env, seed=0, replan=False, still_steps=10, still_px=1.0)
+    replanned = play(loaded, env, seed=0, replan=True, still_steps=10, still_px=1.0)
+    env.close()
+    assert kept["first_rest"] == replanned["first_rest"] == 0 and kept["replans"] == 0
+    assert len(replanned["call_ms"]) == 300 and replanned["replans"] == 29  # at steps 10, 20, ..., 290
+    row = summarise([replanned])
+    assert row["pc_came_to_rest"] == 100.0 and row["replans_per_episode"] == 29

@@ -1,0 +1,184 @@
+"""Why does a trained RDP sometimes stop beside the T and stay there?
+
+    python benchmarks/stall_probe.py --policy-path outputs/.../pretrained_model
+    python benchmarks/stall_probe.py --policy-path … --episodes 50 --seeds 1000 2000 --still-steps 10
+
+A far miss in Push-T is an episode whose agent comes to rest away from the goal and never moves
+again. Two things feed the next action: the observation history and the rolling window, the policy's
+own partly denoised plan. When the agent is at rest both say "at rest". This probe tells the two
+apart. It plays the same episodes (the same env seeds and noise) in two arms:
+
+- ``as trained``: the policy unchanged;
+- ``re-plan when still``: once the emitted actions have stayed within ``--still-px`` pixels for
+  ``--still-steps`` control steps (before the episode ends), the window is dropped
+  (``drop_queued_actions``) and the next call re-runs the init phase from fresh noise on the same
+  observations.
+
+If the re-plan gets the agent going and the far misses fall, the stall lives in the window; if the
+agent stops again at once, the observations themselves map to "stay". Per arm the table gives the
+scores, the episodes that came to rest, the re-plans per episode and the latency per control step
+(p50 and p99: a re-plan costs ``num_init_steps`` evaluations). Writes a JSON and a PNG of the agent's
+speed around the first rest of each episode. Run nothing heavy beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from datetime import date
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from rollout import LoadedPolicy, make_pusht_env, policy_step  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from lerobot_rdp.pusht.lerobot_runs import FAR_MISS_REWARD  # noqa: E402
+
+ARMS = ("as trained", "re-plan when still")
+WINDOW = 30  # control steps either side of the first rest in the plot
+
+
+def is_still(actions: list[np.ndarray], still_steps: int, still_px: float) -> bool:
+    """The last ``still_steps`` actions all lie within ``still_px`` of their mean (env units)."""
+    if len(actions) < still_steps:
+        return False
+    recent = np.stack(actions[-still_steps:])
+    return bool(np.linalg.norm(recent - recent.mean(0), axis=-1).max() <= still_px)
+
+
+def play(loaded: LoadedPolicy, env, seed: int, replan: bool, still_steps: int, still_px: float) -> dict:
+    """One episode; the env seed and torch's seed are the episode's, so both arms start alike."""
+    torch.manual_seed(seed)
+    obs, _ = env.reset(seed=seed)
+    loaded.policy.reset()
+    low, high = env.action_space.low, env.action_space.high
+    actions, speeds, call_ms = [], [], []
+    max_reward, success, first_rest, replans, since_replan = 0.0, False, None, 0, 0
+    while True:
+        t0 = time.perf_counter()
+        action = policy_step(loaded, obs)
+        call_ms.append(1e3 * (time.perf_counter() - t0))
+        actions.append(action)
+        before = np.asarray(obs["agent_pos"], dtype=float)
+        obs, reward, terminated, truncated, _ = env.step(np.clip(action, low, high))
+        speeds.append(float(np.linalg.norm(np.asarray(obs["agent_pos"], dtype=float) - before)))
+        max_reward, since_replan = max(max_reward, float(reward)), since_replan + 1
+        if terminated or truncated:
+            success = bool(terminated)
+            break
+        if since_replan >= still_steps and is_still(actions, still_steps, still_px):
+            if first_rest is None:
+                first_rest = len(actions) - still_steps
+            if replan:
+                loaded.policy.drop_queued_actions()
+                replans, since_replan = replans + 1, 0
+    return {"seed": seed, "max_reward": max_reward, "success": success, "first_rest": first_rest,
+            "replans": replans, "speeds": speeds, "call_ms": call_ms}
+
+
+def summarise(episodes: list[dict]) -> dict:
+    rewards = np.array([e["max_reward"] for e in episodes])
+    rested = [e for e in episodes if e["first_rest"] is not None]
+    calls = np.concatenate([e["call_ms"][1:] for e in episodes])  # the first call is the init phase
+    return {
+        "avg_max_reward": float(rewards.mean()),
+        "pc_success": 100.0 * float(np.mean([e["success"] for e in episodes])),
+        "pc_far_miss": 100.0 * float(np.mean(rewards < FAR_MISS_REWARD)),
+        "pc_came_to_rest": 100.0 * len(rested) / len(episodes),
+        "pc_rested_and_far_miss": 100.0 * sum(e["max_reward"] < FAR_MISS_REWARD for e in rested)
+        / len(episodes),
+        "replans_per_episode": float(np.mean([e["replans"] for e in episodes])),
+        "p50_ms": float(np.percentile(calls, 50)),
+        "p99_ms": float(np.percentile(calls, 99)),
+    }
+
+
+def speed_around_rest(episodes: list[dict]) -> np.ndarray:
+    """Agent speed (px per step) from WINDOW steps before the first rest to WINDOW after; NaN off the
+    episode. One row per episode that came to rest."""
+    rows = []
+    for e in episodes:
+        if e["first_rest"] is None:
+            continue
+        row = np.full(2 * WINDOW, np.nan)
+        for k in range(-WINDOW, WINDOW):
+            if 0 <= e["first_rest"] + k < len(e["speeds"]):
+                row[k + WINDOW] = e["speeds"][e["first_rest"] + k]
+        rows.append(row)
+    return np.array(rows).reshape(-1, 2 * WINDOW)
+
+
+def plot(results: dict[str, list[dict]], still_steps: int, path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(7, 4))
+    x = np.arange(-WINDOW, WINDOW)
+    for arm, episodes in results.items():
+        speeds = speed_around_rest(episodes)
+        if len(speeds):
+            ax.plot(x, np.nanmedian(speeds, axis=0), label=f"{arm} ({len(speeds)} episodes at rest)")
+    ax.axvspan(0, still_steps, color="0.9", label="the still steps that trigger a re-plan")
+    ax.set(xlabel="control steps from the first rest", ylabel="median agent speed (px per step)",
+           title="Push-T: the agent's speed around its first rest")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy-path", required=True)
+    parser.add_argument("--episodes", type=int, default=50, help="per seed")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1000, 2000],
+                        help="episode i of seed s plays env seed s + i")
+    parser.add_argument("--still-steps", type=int, default=10)
+    parser.add_argument("--still-px", type=float, default=1.0)
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/stall_probe"),
+                        help="writes <out>.json and <out>.png")
+    args = parser.parse_args()
+    if args.still_steps < 2 or args.still_px <= 0:
+        parser.error("--still-steps must be >= 2 and --still-px > 0")
+    if not (Path(args.policy_path) / "model.safetensors").is_file():
+        parser.error(f"{args.policy_path} holds no model.safetensors: pass a pretrained_model folder")
+
+    loaded = LoadedPolicy.from_checkpoint(args.policy_path)
+    torch.set_num_threads(loaded.policy.config.inference_threads or 1)
+    env = make_pusht_env(loaded.policy)
+    seeds = [s + i for s in args.seeds for i in range(args.episodes)]
+    results = {}
+    for arm in ARMS:
+        results[arm] = [play(loaded, env, seed, arm != "as trained", args.still_steps, args.still_px)
+                        for seed in tqdm(seeds, desc=arm)]
+    env.close()
+
+    summary = {arm: summarise(episodes) for arm, episodes in results.items()}
+    cols = list(next(iter(summary.values())))
+    print(f"{'arm':<20}" + "".join(f"{c:>24}" for c in cols))
+    for arm, row in summary.items():
+        print(f"{arm:<20}" + "".join(f"{row[c]:>24.3f}" for c in cols))
+    base, replan = summary["as trained"], summary["re-plan when still"]
+    print(f"re-plan / as trained: far misses {replan['pc_far_miss']:.1f} / {base['pc_far_miss']:.1f} %, "
+          f"p99 {replan['p99_ms'] / base['p99_ms']:.2f}x")
+    print(f"at rest: the last {args.still_steps} actions within {args.still_px} px; "
+          f"pc_far_miss: a best reward below {FAR_MISS_REWARD}")
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"policy_path": str(args.policy_path), "date": date.today().isoformat(),
+               "seeds": args.seeds, "episodes_per_seed": args.episodes, "still_steps": args.still_steps,
+               "still_px": args.still_px, "summary": summary,
+               "episodes": {arm: [{k: e[k] for k in ("seed", "max_reward", "success", "first_rest",
+                                                      "replans")} for e in eps]
+                            for arm, eps in results.items()}}
+    args.out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
+    plot(results, args.still_steps, args.out.with_suffix(".png"))
+    print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.png')}")
+
+
+if __name__ == "__main__":
+    main()
