@@ -17,8 +17,9 @@ apart. It plays the same episodes (the same env seeds and noise) in two arms:
 If the re-plan gets the agent going and the far misses fall, the stall lives in the window; if the
 agent stops again at once, the observations themselves map to "stay". Per arm the table gives the
 scores, the episodes that came to rest, the re-plans per episode and the latency per control step
-(p50 and p99: a re-plan costs ``num_init_steps`` evaluations). Writes a JSON and a PNG of the agent's
-speed around the first rest of each episode. Run nothing heavy beside it.
+(p50 and p99: a re-plan costs ``num_init_steps`` evaluations). It also gives the agent's mean speed in the
+far misses and in the other episodes: an agent that wanders is not one that stops. Writes a JSON and a
+PNG of the agent's speed over the episode. Run nothing heavy beside it.
 """
 
 from __future__ import annotations
@@ -41,7 +42,6 @@ from tqdm import tqdm  # noqa: E402
 from lerobot_rdp.pusht.lerobot_runs import FAR_MISS_REWARD  # noqa: E402
 
 ARMS = ("as trained", "re-plan when still")
-WINDOW = 30  # control steps either side of the first rest in the plot
 
 
 def is_still(actions: list[np.ndarray], still_steps: int, still_px: float) -> bool:
@@ -82,10 +82,17 @@ def play(loaded: LoadedPolicy, env, seed: int, replan: bool, still_steps: int, s
             "replans": replans, "speeds": speeds, "call_ms": call_ms}
 
 
+def mean_speed(episodes: list[dict]) -> float:
+    """Mean agent speed (px per control step) over every step of ``episodes``; NaN for none."""
+    steps = [s for e in episodes for s in e["speeds"]]
+    return float(np.mean(steps)) if steps else float("nan")
+
+
 def summarise(episodes: list[dict]) -> dict:
     rewards = np.array([e["max_reward"] for e in episodes])
     rested = [e for e in episodes if e["first_rest"] is not None]
     calls = np.concatenate([e["call_ms"][1:] for e in episodes])  # the first call is the init phase
+    far = [e for e in episodes if e["max_reward"] < FAR_MISS_REWARD]
     return {
         "avg_max_reward": float(rewards.mean()),
         "pc_success": 100.0 * float(np.mean([e["success"] for e in episodes])),
@@ -94,37 +101,43 @@ def summarise(episodes: list[dict]) -> dict:
         "pc_rested_and_far_miss": 100.0 * sum(e["max_reward"] < FAR_MISS_REWARD for e in rested)
         / len(episodes),
         "replans_per_episode": float(np.mean([e["replans"] for e in episodes])),
+        "far_miss_speed_px": mean_speed(far),
+        "other_speed_px": mean_speed([e for e in episodes if e["max_reward"] >= FAR_MISS_REWARD]),
         "p50_ms": float(np.percentile(calls, 50)),
         "p99_ms": float(np.percentile(calls, 99)),
     }
 
 
-def speed_around_rest(episodes: list[dict]) -> np.ndarray:
-    """Agent speed (px per step) from WINDOW steps before the first rest to WINDOW after; NaN off the
-    episode. One row per episode that came to rest."""
-    rows = []
-    for e in episodes:
-        if e["first_rest"] is None:
-            continue
-        row = np.full(2 * WINDOW, np.nan)
-        for k in range(-WINDOW, WINDOW):
-            if 0 <= e["first_rest"] + k < len(e["speeds"]):
-                row[k + WINDOW] = e["speeds"][e["first_rest"] + k]
-        rows.append(row)
-    return np.array(rows).reshape(-1, 2 * WINDOW)
+def median_speed(episodes: list[dict], steps: int = 300) -> np.ndarray:
+    """Median agent speed at each control step over ``episodes`` (NaN where none is still running)."""
+    speeds = np.full((max(len(episodes), 1), steps), np.nan)
+    for i, e in enumerate(episodes):
+        n = min(steps, len(e["speeds"]))
+        speeds[i, :n] = e["speeds"][:n]
+    with np.errstate(all="ignore"):
+        return np.nanmedian(speeds, axis=0) if episodes else speeds[0]
 
 
-def plot(results: dict[str, list[dict]], still_steps: int, path: Path) -> None:
-    fig, ax = plt.subplots(figsize=(7, 4))
-    x = np.arange(-WINDOW, WINDOW)
+def plot(results: dict[str, list[dict]], path: Path) -> None:
+    """Left: how fast the agent moves in far misses and in the other episodes. Right: the scores."""
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [2, 1]})
     for arm, episodes in results.items():
-        speeds = speed_around_rest(episodes)
-        if len(speeds):
-            ax.plot(x, np.nanmedian(speeds, axis=0), label=f"{arm} ({len(speeds)} episodes at rest)")
-    ax.axvspan(0, still_steps, color="0.9", label="the still steps that trigger a re-plan")
-    ax.set(xlabel="control steps from the first rest", ylabel="median agent speed (px per step)",
-           title="Push-T: the agent's speed around its first rest")
+        far = [e for e in episodes if e["max_reward"] < FAR_MISS_REWARD]
+        other = [e for e in episodes if e["max_reward"] >= FAR_MISS_REWARD]
+        style = "-" if arm == "as trained" else "--"
+        ax.plot(median_speed(far), style, color="C3", label=f"{arm}: far misses ({len(far)})")
+        ax.plot(median_speed(other), style, color="C0", label=f"{arm}: the others ({len(other)})")
+    ax.set(xlabel="control step", ylabel="median agent speed (px per step)",
+           title="Push-T: does the agent stop in a far miss?")
     ax.legend(fontsize=8)
+    names = list(results)
+    summary = [summarise(results[arm]) for arm in names]
+    x = np.arange(len(names))
+    for k, (key, label) in enumerate((("pc_success", "success"), ("pc_far_miss", "far misses"),
+                                      ("pc_came_to_rest", "came to rest"))):
+        bx.bar(x + (k - 1) * 0.25, [row[key] for row in summary], 0.25, label=label)
+    bx.set(xticks=x, xticklabels=names, ylabel="% of episodes")
+    bx.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -176,7 +189,7 @@ def main() -> None:
                                                       "replans")} for e in eps]
                             for arm, eps in results.items()}}
     args.out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
-    plot(results, args.still_steps, args.out.with_suffix(".png"))
+    plot(results, args.out.with_suffix(".png"))
     print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.png')}")
 
 

@@ -238,10 +238,11 @@ def test_stall_probe_replans_a_policy_at_rest_and_counts_its_cost(tmp_path):
     from conftest import keypoint_features, small_config
     from lerobot.policies.factory import make_pre_post_processors
     from rollout import LoadedPolicy, make_pusht_env
-    from stall_probe import is_still, play, summarise  # benchmarks/, on sys.path
+    from stall_probe import is_still, play, plot, summarise  # benchmarks/, on sys.path
     from test_export import stats_for
 
     from lerobot_rdp import RollingDiffusionPolicy
+    from lerobot_rdp.pusht.lerobot_runs import FAR_MISS_REWARD
 
     assert not is_still([np.zeros(2)] * 4, still_steps=5, still_px=1.0)  # too few actions yet
     assert is_still([np.zeros(2)] * 4 + [np.full(2, 0.5)], still_steps=5, still_px=1.0)
@@ -263,3 +264,8 @@ def test_stall_probe_replans_a_policy_at_rest_and_counts_its_cost(tmp_path):
     assert len(replanned["call_ms"]) == 300 and replanned["replans"] == 29  # at steps 10, 20, ..., 290
     row = summarise([replanned])
     assert row["pc_came_to_rest"] == 100.0 and row["replans_per_episode"] == 29
+    speeds = ("far_miss_speed_px", "other_speed_px")
+    moved, none = speeds if replanned["max_reward"] < FAR_MISS_REWARD else speeds[::-1]
+    assert row[moved] == pytest.approx(np.mean(replanned["speeds"])) and np.isnan(row[none])
+    plot({"as trained": [kept], "re-plan when still": [replanned]}, tmp_path / "probe.png")
+    assert (tmp_path / "probe.png").stat().st_size > 0
