@@ -39,7 +39,7 @@ import torch  # noqa: E402
 from rollout import LoadedPolicy, make_pusht_env, policy_step  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from lerobot_rdp.pusht.lerobot_runs import FAR_MISS_REWARD  # noqa: E402
+from lerobot_rdp.pusht.lerobot_runs import FAR_MISS_REWARD, NEAR_MISS_REWARD  # noqa: E402
 
 ARMS = ("as trained", "re-plan when still")
 
@@ -93,16 +93,19 @@ def summarise(episodes: list[dict]) -> dict:
     rested = [e for e in episodes if e["first_rest"] is not None]
     calls = np.concatenate([e["call_ms"][1:] for e in episodes])  # the first call is the init phase
     far = [e for e in episodes if e["max_reward"] < FAR_MISS_REWARD]
+    near = [e for e in episodes if e["max_reward"] >= NEAR_MISS_REWARD and not e["success"]]
     return {
         "avg_max_reward": float(rewards.mean()),
         "pc_success": 100.0 * float(np.mean([e["success"] for e in episodes])),
-        "pc_far_miss": 100.0 * float(np.mean(rewards < FAR_MISS_REWARD)),
+        "pc_near_miss": 100.0 * len(near) / len(episodes),
+        "pc_far_miss": 100.0 * len(far) / len(episodes),
         "pc_came_to_rest": 100.0 * len(rested) / len(episodes),
         "pc_rested_and_far_miss": 100.0 * sum(e["max_reward"] < FAR_MISS_REWARD for e in rested)
         / len(episodes),
         "replans_per_episode": float(np.mean([e["replans"] for e in episodes])),
         "far_miss_speed_px": mean_speed(far),
-        "other_speed_px": mean_speed([e for e in episodes if e["max_reward"] >= FAR_MISS_REWARD]),
+        "near_miss_speed_px": mean_speed(near),
+        "success_speed_px": mean_speed([e for e in episodes if e["success"]]),
         "p50_ms": float(np.percentile(calls, 50)),
         "p99_ms": float(np.percentile(calls, 99)),
     }
@@ -172,14 +175,15 @@ def main() -> None:
 
     summary = {arm: summarise(episodes) for arm, episodes in results.items()}
     cols = list(next(iter(summary.values())))
-    print(f"{'arm':<20}" + "".join(f"{c:>24}" for c in cols))
+    print(f"{'arm':<20}" + "".join(f"{c:>{len(c) + 2}}" for c in cols))
     for arm, row in summary.items():
-        print(f"{arm:<20}" + "".join(f"{row[c]:>24.3f}" for c in cols))
+        print(f"{arm:<20}" + "".join(f"{row[c]:>{len(c) + 2}.3f}" for c in cols))
     base, replan = summary["as trained"], summary["re-plan when still"]
     print(f"re-plan / as trained: far misses {replan['pc_far_miss']:.1f} / {base['pc_far_miss']:.1f} %, "
           f"p99 {replan['p99_ms'] / base['p99_ms']:.2f}x")
-    print(f"at rest: the last {args.still_steps} actions within {args.still_px} px; "
-          f"pc_far_miss: a best reward below {FAR_MISS_REWARD}")
+    print(f"at rest: the last {args.still_steps} actions within {args.still_px} px; pc_near_miss: failed "
+          f"with a best reward of {NEAR_MISS_REWARD} or more; pc_far_miss: a best reward below "
+          f"{FAR_MISS_REWARD}; speeds: the agent's mean px per control step in those episodes")
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     payload = {"policy_path": str(args.policy_path), "date": date.today().isoformat(),

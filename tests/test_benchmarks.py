@@ -264,8 +264,10 @@ def test_stall_probe_replans_a_policy_at_rest_and_counts_its_cost(tmp_path):
     assert len(replanned["call_ms"]) == 300 and replanned["replans"] == 29  # at steps 10, 20, ..., 290
     row = summarise([replanned])
     assert row["pc_came_to_rest"] == 100.0 and row["replans_per_episode"] == 29
-    speeds = ("far_miss_speed_px", "other_speed_px")
-    moved, none = speeds if replanned["max_reward"] < FAR_MISS_REWARD else speeds[::-1]
-    assert row[moved] == pytest.approx(np.mean(replanned["speeds"])) and np.isnan(row[none])
+    far = replanned["max_reward"] < FAR_MISS_REWARD
+    assert row["pc_far_miss"] == (100.0 if far else 0.0) and not replanned["success"]
+    assert row["far_miss_speed_px"] == pytest.approx(np.mean(replanned["speeds"])) if far \
+        else np.isnan(row["far_miss_speed_px"])
+    assert np.isnan(row["success_speed_px"])
     plot({"as trained": [kept], "re-plan when still": [replanned]}, tmp_path / "probe.png")
     assert (tmp_path / "probe.png").stat().st_size > 0
