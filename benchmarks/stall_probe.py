@@ -3,10 +3,10 @@
     python benchmarks/stall_probe.py --policy-path outputs/.../pretrained_model
     python benchmarks/stall_probe.py --policy-path … --episodes 50 --seeds 1000 2000 --still-steps 10
 
-A far miss in Push-T is an episode whose agent comes to rest away from the goal and never moves
-again. Two things feed the next action: the observation history and the rolling window, the policy's
-own partly denoised plan. When the agent is at rest both say "at rest". This probe tells the two
-apart. It plays the same episodes (the same env seeds and noise) in two arms:
+A far miss in Push-T is an episode whose T never gets near its place; in some, the agent looks as if it
+has stopped beside the T. Two things feed the next action: the observation history and the rolling
+window, the policy's own partly denoised plan. When the agent is at rest both say "at rest". This
+probe tells the two apart. It plays the same episodes (the same env seeds and noise) in two arms:
 
 - ``as trained``: the policy unchanged;
 - ``re-plan when still``: once the emitted actions have stayed within ``--still-px`` pixels for
@@ -17,9 +17,9 @@ apart. It plays the same episodes (the same env seeds and noise) in two arms:
 If the re-plan gets the agent going and the far misses fall, the stall lives in the window; if the
 agent stops again at once, the observations themselves map to "stay". Per arm the table gives the
 scores, the episodes that came to rest, the re-plans per episode and the latency per control step
-(p50 and p99: a re-plan costs ``num_init_steps`` evaluations). It also gives the agent's mean speed in the
-far misses and in the other episodes: an agent that wanders is not one that stops. Writes a JSON and a
-PNG of the agent's speed over the episode. Run nothing heavy beside it.
+(p50 and p99: a re-plan costs ``num_init_steps`` evaluations). It also gives the agent's mean speed in
+far misses, near misses and successes: an agent that wanders is not one that stops. Writes a JSON and
+a PNG of the agent's speed over the episode. Run nothing heavy beside it.
 """
 
 from __future__ import annotations
@@ -39,7 +39,12 @@ import torch  # noqa: E402
 from rollout import LoadedPolicy, make_pusht_env, policy_step  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from lerobot_rdp.pusht.lerobot_runs import FAR_MISS_REWARD, NEAR_MISS_REWARD  # noqa: E402
+from lerobot_rdp.pusht.lerobot_runs import (  # noqa: E402
+    FAR_MISS_REWARD,
+    NEAR_MISS_REWARD,
+    is_far_miss,
+    is_near_miss,
+)
 
 ARMS = ("as trained", "re-plan when still")
 
@@ -92,16 +97,15 @@ def summarise(episodes: list[dict]) -> dict:
     rewards = np.array([e["max_reward"] for e in episodes])
     rested = [e for e in episodes if e["first_rest"] is not None]
     calls = np.concatenate([e["call_ms"][1:] for e in episodes])  # the first call is the init phase
-    far = [e for e in episodes if e["max_reward"] < FAR_MISS_REWARD]
-    near = [e for e in episodes if e["max_reward"] >= NEAR_MISS_REWARD and not e["success"]]
+    far = [e for e in episodes if is_far_miss(e["max_reward"])]
+    near = [e for e in episodes if is_near_miss(e["max_reward"], e["success"])]
     return {
         "avg_max_reward": float(rewards.mean()),
         "pc_success": 100.0 * float(np.mean([e["success"] for e in episodes])),
         "pc_near_miss": 100.0 * len(near) / len(episodes),
         "pc_far_miss": 100.0 * len(far) / len(episodes),
         "pc_came_to_rest": 100.0 * len(rested) / len(episodes),
-        "pc_rested_and_far_miss": 100.0 * sum(e["max_reward"] < FAR_MISS_REWARD for e in rested)
-        / len(episodes),
+        "pc_rested_and_far_miss": 100.0 * sum(e["first_rest"] is not None for e in far) / len(episodes),
         "replans_per_episode": float(np.mean([e["replans"] for e in episodes])),
         "far_miss_speed_px": mean_speed(far),
         "near_miss_speed_px": mean_speed(near),
@@ -111,34 +115,32 @@ def summarise(episodes: list[dict]) -> dict:
     }
 
 
-def median_speed(episodes: list[dict], steps: int = 300) -> np.ndarray:
+def median_speed(episodes: list[dict]) -> np.ndarray:
     """Median agent speed at each control step over ``episodes`` (NaN where none is still running)."""
-    speeds = np.full((max(len(episodes), 1), steps), np.nan)
+    speeds = np.full((max(len(episodes), 1), max((len(e["speeds"]) for e in episodes), default=1)), np.nan)
     for i, e in enumerate(episodes):
-        n = min(steps, len(e["speeds"]))
-        speeds[i, :n] = e["speeds"][:n]
+        speeds[i, :len(e["speeds"])] = e["speeds"]
     with np.errstate(all="ignore"):
         return np.nanmedian(speeds, axis=0) if episodes else speeds[0]
 
 
-def plot(results: dict[str, list[dict]], path: Path) -> None:
+def plot(results: dict[str, list[dict]], summary: dict[str, dict], path: Path) -> None:
     """Left: how fast the agent moves in far misses and in the other episodes. Right: the scores."""
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [2, 1]})
     for arm, episodes in results.items():
-        far = [e for e in episodes if e["max_reward"] < FAR_MISS_REWARD]
-        other = [e for e in episodes if e["max_reward"] >= FAR_MISS_REWARD]
+        far = [e for e in episodes if is_far_miss(e["max_reward"])]
+        other = [e for e in episodes if not is_far_miss(e["max_reward"])]
         style = "-" if arm == "as trained" else "--"
         ax.plot(median_speed(far), style, color="C3", label=f"{arm}: far misses ({len(far)})")
         ax.plot(median_speed(other), style, color="C0", label=f"{arm}: the others ({len(other)})")
     ax.set(xlabel="control step", ylabel="median agent speed (px per step)",
            title="Push-T: does the agent stop in a far miss?")
     ax.legend(fontsize=8)
-    names = list(results)
-    summary = [summarise(results[arm]) for arm in names]
+    names = list(summary)
     x = np.arange(len(names))
     for k, (key, label) in enumerate((("pc_success", "success"), ("pc_far_miss", "far misses"),
                                       ("pc_came_to_rest", "came to rest"))):
-        bx.bar(x + (k - 1) * 0.25, [row[key] for row in summary], 0.25, label=label)
+        bx.bar(x + (k - 1) * 0.25, [summary[arm][key] for arm in names], 0.25, label=label)
     bx.set(xticks=x, xticklabels=names, ylabel="% of episodes")
     bx.legend(fontsize=8)
     fig.tight_layout()
@@ -193,7 +195,7 @@ def main() -> None:
                                                       "replans")} for e in eps]
                             for arm, eps in results.items()}}
     args.out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
-    plot(results, args.out.with_suffix(".png"))
+    plot(results, summary, args.out.with_suffix(".png"))
     print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.png')}")
 
 

@@ -269,5 +269,6 @@ def test_stall_probe_replans_a_policy_at_rest_and_counts_its_cost(tmp_path):
     assert row["far_miss_speed_px"] == pytest.approx(np.mean(replanned["speeds"])) if far \
         else np.isnan(row["far_miss_speed_px"])
     assert np.isnan(row["success_speed_px"])
-    plot({"as trained": [kept], "re-plan when still": [replanned]}, tmp_path / "probe.png")
+    arms = {"as trained": [kept], "re-plan when still": [replanned]}
+    plot(arms, {arm: summarise(eps) for arm, eps in arms.items()}, tmp_path / "probe.png")
     assert (tmp_path / "probe.png").stat().st_size > 0

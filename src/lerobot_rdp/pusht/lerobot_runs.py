@@ -134,6 +134,16 @@ def over_seeds(per_seed: list[dict]) -> dict[str, float]:
     return summary
 
 
+def is_near_miss(max_reward: float, success: bool) -> bool:
+    """A failed episode whose T got almost in place."""
+    return max_reward >= NEAR_MISS_REWARD and not success
+
+
+def is_far_miss(max_reward: float) -> bool:
+    """An episode whose T never got near its place."""
+    return max_reward < FAR_MISS_REWARD
+
+
 def misses(eval_info: dict) -> dict[str, float]:
     """The shares of episodes that failed near the goal and far from it: they tell a policy that gets
     close but does not finish (success is the bottleneck) from one that sometimes never gets going (the
@@ -145,8 +155,8 @@ def misses(eval_info: dict) -> dict[str, float]:
     if not rewards or len(rewards) != len(successes):
         raise ValueError(f"eval_info.json has {len(rewards)} max_rewards and {len(successes)} successes: "
                          f"not a finished lerobot-eval of Push-T")
-    near = sum(r >= NEAR_MISS_REWARD and not ok for r, ok in zip(rewards, successes, strict=True))
-    far = sum(r < FAR_MISS_REWARD for r in rewards)
+    near = sum(is_near_miss(r, ok) for r, ok in zip(rewards, successes, strict=True))
+    far = sum(is_far_miss(r) for r in rewards)
     return {"pc_near_miss": 100.0 * near / len(rewards), "pc_far_miss": 100.0 * far / len(rewards)}
 
 
