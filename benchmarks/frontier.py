@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from harness import interleaved, machine_info
 
-from lerobot_rdp.pusht.lerobot_runs import FAR_MISS_REWARD, NEAR_MISS_REWARD, cached_eval, over_seeds
+from lerobot_rdp.pusht.lerobot_runs import MISS_LEGEND, cached_eval, over_seeds
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -173,8 +173,7 @@ def main() -> None:
         print(f"{r['label']:<14} {r['avg_max_reward']:>15.3f} {r['pc_success']:>10.1f}% "
               f"{r['pc_near_miss']:>12.1f}% {r['pc_far_miss']:>11.1f}% {r['p50_ms']:>9.2f} "
               f"{r['p99_ms']:>9.2f} {ratio:>13.1f}x")
-    print(f"pc_near_miss: episodes that failed with a best reward of {NEAR_MISS_REWARD} or more; "
-          f"pc_far_miss: a best reward below {FAR_MISS_REWARD}")
+    print(MISS_LEGEND)
     print(f"DP points both better and faster than RDP S=1: {dominating or 'none'}")
     print(f"wrote {args.out_dir / 'frontier.json'} and {args.out_dir / 'frontier.png'}")
 

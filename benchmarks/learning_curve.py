@@ -41,8 +41,7 @@ from baselines import DP_ARGS, DP_CHI_ARGS
 from lerobot_rdp.configuration_rolling_diffusion import RollingDiffusionConfig
 from lerobot_rdp.pusht.lerobot_runs import (
     BIN,
-    FAR_MISS_REWARD,
-    NEAR_MISS_REWARD,
+    MISS_LEGEND,
     cached_eval,
     import_pusht_once,
     log_records,
@@ -407,8 +406,7 @@ def main() -> None:
             print(f"{label:<62} {pt['step']:>6} {pt['minutes']:>6.1f} {pt['avg_max_reward']:>9.3f} ± "
                   f"{pt['avg_max_reward_std']:.3f} {pt['pc_success']:>6.1f} ± {pt['pc_success_std']:.1f} "
                   f"{misses}")
-    print(f"pc_near_miss: episodes that failed with a best reward of {NEAR_MISS_REWARD} or more (the T "
-          f"almost in place); pc_far_miss: a best reward below {FAR_MISS_REWARD}")
+    print(MISS_LEGEND)
     print(f"\nwrote {out / 'learning_curve.json'} and {out / 'learning_curve.png'}")
 
 

@@ -18,8 +18,14 @@ If the re-plan gets the agent going and the far misses fall, the stall lives in 
 agent stops again at once, the observations themselves map to "stay". Per arm the table gives the
 scores, the episodes that came to rest, the re-plans per episode and the latency per control step
 (p50 and p99: a re-plan costs ``num_init_steps`` evaluations). It also gives the agent's mean speed in
-far misses, near misses and successes: an agent that wanders is not one that stops. Writes a JSON and
-a PNG of the agent's speed over the episode. Run nothing heavy beside it.
+far misses, near misses and successes: an agent that wanders is not one that stops.
+
+A near miss ends with the T almost in place. At each episode's best coverage the probe records the
+T's distance from its goal position (px) and angle (degrees), and two coverages of what-ifs: the T
+turned to the goal angle where it stood, and the T moved to the goal position at its own angle. If
+turning it alone would have succeeded, the angle is what the policy failed to finish. Writes a JSON
+and a PNG of the agent's speed over the episode and of the near misses' pose errors. Run nothing
+heavy beside it.
 """
 
 from __future__ import annotations
@@ -39,12 +45,8 @@ import torch  # noqa: E402
 from rollout import LoadedPolicy, make_pusht_env, policy_step  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from lerobot_rdp.pusht.lerobot_runs import (  # noqa: E402
-    FAR_MISS_REWARD,
-    NEAR_MISS_REWARD,
-    is_far_miss,
-    is_near_miss,
-)
+from lerobot_rdp.pusht.geometry import GOAL_POSE, SUCCESS_THRESHOLD, PushTGeometry  # noqa: E402
+from lerobot_rdp.pusht.lerobot_runs import MISS_LEGEND, is_far_miss, is_near_miss  # noqa: E402
 
 ARMS = ("as trained", "re-plan when still")
 
@@ -65,15 +67,18 @@ def play(loaded: LoadedPolicy, env, seed: int, replan: bool, still_steps: int, s
     low, high = env.action_space.low, env.action_space.high
     actions, speeds, call_ms = [], [], []
     max_reward, success, first_rest, replans, since_replan = 0.0, False, None, 0, 0
+    best_coverage, best_pose = -1.0, None
     while True:
         t0 = time.perf_counter()
         action = policy_step(loaded, obs)
         call_ms.append(1e3 * (time.perf_counter() - t0))
         actions.append(action)
         before = np.asarray(obs["agent_pos"], dtype=float)
-        obs, reward, terminated, truncated, _ = env.step(np.clip(action, low, high))
+        obs, reward, terminated, truncated, info = env.step(np.clip(action, low, high))
         speeds.append(float(np.linalg.norm(np.asarray(obs["agent_pos"], dtype=float) - before)))
         max_reward, since_replan = max(max_reward, float(reward)), since_replan + 1
+        if info["coverage"] > best_coverage:
+            best_coverage, best_pose = float(info["coverage"]), np.asarray(info["block_pose"], dtype=float)
         if terminated or truncated:
             success = bool(terminated)
             break
@@ -84,7 +89,35 @@ def play(loaded: LoadedPolicy, env, seed: int, replan: bool, still_steps: int, s
                 loaded.policy.drop_queued_actions()
                 replans, since_replan = replans + 1, 0
     return {"seed": seed, "max_reward": max_reward, "success": success, "first_rest": first_rest,
-            "replans": replans, "speeds": speeds, "call_ms": call_ms}
+            "replans": replans, "speeds": speeds, "call_ms": call_ms,
+            "best_coverage": best_coverage, "best_block_pose": best_pose.tolist(), **pose_errors(best_pose)}
+
+
+_GEOMETRY: PushTGeometry | None = None
+
+
+def pose_errors(pose: np.ndarray) -> dict[str, float]:
+    """How far the T at ``pose`` (x, y, angle) is from its goal, and what fixing one part would cover."""
+    global _GEOMETRY
+    _GEOMETRY = _GEOMETRY or PushTGeometry()
+    turn = (pose[2] - GOAL_POSE[2] + np.pi) % (2 * np.pi) - np.pi
+    return {"position_error_px": float(np.linalg.norm(pose[:2] - GOAL_POSE[:2])),
+            "angle_error_deg": float(np.degrees(abs(turn))),
+            "coverage_at_goal_angle": _GEOMETRY.coverage(np.array([pose[0], pose[1], GOAL_POSE[2]])),
+            "coverage_at_goal_position": _GEOMETRY.coverage(np.array([*GOAL_POSE[:2], pose[2]]))}
+
+
+def pose_summary(episodes: list[dict]) -> dict[str, float]:
+    """Median pose errors at the best coverage of ``episodes``, and the shares that one fix would finish."""
+    if not episodes:
+        return {k: float("nan") for k in ("position_error_px", "angle_error_deg", "pc_done_by_angle",
+                                           "pc_done_by_position")}
+    return {"position_error_px": float(np.median([e["position_error_px"] for e in episodes])),
+            "angle_error_deg": float(np.median([e["angle_error_deg"] for e in episodes])),
+            "pc_done_by_angle": 100.0 * float(np.mean([e["coverage_at_goal_angle"] > SUCCESS_THRESHOLD
+                                                       for e in episodes])),
+            "pc_done_by_position": 100.0 * float(np.mean([e["coverage_at_goal_position"] > SUCCESS_THRESHOLD
+                                                          for e in episodes]))}
 
 
 def mean_speed(episodes: list[dict]) -> float:
@@ -99,6 +132,7 @@ def summarise(episodes: list[dict]) -> dict:
     calls = np.concatenate([e["call_ms"][1:] for e in episodes])  # the first call is the init phase
     far = [e for e in episodes if is_far_miss(e["max_reward"])]
     near = [e for e in episodes if is_near_miss(e["max_reward"], e["success"])]
+    succeeded = [e for e in episodes if e["success"]]
     return {
         "avg_max_reward": float(rewards.mean()),
         "pc_success": 100.0 * float(np.mean([e["success"] for e in episodes])),
@@ -109,7 +143,9 @@ def summarise(episodes: list[dict]) -> dict:
         "replans_per_episode": float(np.mean([e["replans"] for e in episodes])),
         "far_miss_speed_px": mean_speed(far),
         "near_miss_speed_px": mean_speed(near),
-        "success_speed_px": mean_speed([e for e in episodes if e["success"]]),
+        "success_speed_px": mean_speed(succeeded),
+        **{f"near_miss_{k}": v for k, v in pose_summary(near).items()},
+        **{f"success_{k}": v for k, v in pose_summary(succeeded).items() if k.endswith(("px", "deg"))},
         "p50_ms": float(np.percentile(calls, 50)),
         "p99_ms": float(np.percentile(calls, 99)),
     }
@@ -125,8 +161,9 @@ def median_speed(episodes: list[dict]) -> np.ndarray:
 
 
 def plot(results: dict[str, list[dict]], summary: dict[str, dict], path: Path) -> None:
-    """Left: how fast the agent moves in far misses and in the other episodes. Right: the scores."""
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [2, 1]})
+    """Left: how fast the agent moves in far misses and in the other episodes. Middle: the scores.
+    Right: where the first arm's near misses and successes left the T, against its goal pose."""
+    fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(15, 4), gridspec_kw={"width_ratios": [2, 1, 1.3]})
     for arm, episodes in results.items():
         far = [e for e in episodes if is_far_miss(e["max_reward"])]
         other = [e for e in episodes if not is_far_miss(e["max_reward"])]
@@ -143,6 +180,19 @@ def plot(results: dict[str, list[dict]], summary: dict[str, dict], path: Path) -
         bx.bar(x + (k - 1) * 0.25, [summary[arm][key] for arm in names], 0.25, label=label)
     bx.set(xticks=x, xticklabels=names, ylabel="% of episodes")
     bx.legend(fontsize=8)
+    arm, episodes = next(iter(results.items()))
+    near = [e for e in episodes if is_near_miss(e["max_reward"], e["success"])]
+    groups = (("successes", [e for e in episodes if e["success"]], "0.6"),
+              ("near misses that the goal angle would finish",
+               [e for e in near if e["coverage_at_goal_angle"] > SUCCESS_THRESHOLD], "C1"),
+              ("the other near misses", [e for e in near if e["coverage_at_goal_angle"] <= SUCCESS_THRESHOLD],
+               "C3"))
+    for label, group, color in groups:
+        cx.scatter([e["position_error_px"] for e in group], [e["angle_error_deg"] for e in group], s=14,
+                   color=color, label=f"{label} ({len(group)})")
+    cx.set(xlabel="T position error at best coverage (px)", ylabel="T angle error (degrees)",
+           title=f"{arm}: how far from its goal pose")
+    cx.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -157,6 +207,8 @@ def main() -> None:
                         help="episode i of seed s plays env seed s + i")
     parser.add_argument("--still-steps", type=int, default=10)
     parser.add_argument("--still-px", type=float, default=1.0)
+    parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS),
+                        help="'as trained' alone halves the time when only the misses are wanted")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/stall_probe"),
                         help="writes <out>.json and <out>.png")
     args = parser.parse_args()
@@ -170,30 +222,33 @@ def main() -> None:
     env = make_pusht_env(loaded.policy)
     seeds = [s + i for s in args.seeds for i in range(args.episodes)]
     results = {}
-    for arm in ARMS:
+    for arm in args.arms:
         results[arm] = [play(loaded, env, seed, arm != "as trained", args.still_steps, args.still_px)
                         for seed in tqdm(seeds, desc=arm)]
     env.close()
 
     summary = {arm: summarise(episodes) for arm, episodes in results.items()}
-    cols = list(next(iter(summary.values())))
-    print(f"{'arm':<20}" + "".join(f"{c:>{len(c) + 2}}" for c in cols))
-    for arm, row in summary.items():
-        print(f"{arm:<20}" + "".join(f"{row[c]:>{len(c) + 2}.3f}" for c in cols))
-    base, replan = summary["as trained"], summary["re-plan when still"]
-    print(f"re-plan / as trained: far misses {replan['pc_far_miss']:.1f} / {base['pc_far_miss']:.1f} %, "
-          f"p99 {replan['p99_ms'] / base['p99_ms']:.2f}x")
-    print(f"at rest: the last {args.still_steps} actions within {args.still_px} px; pc_near_miss: failed "
-          f"with a best reward of {NEAR_MISS_REWARD} or more; pc_far_miss: a best reward below "
-          f"{FAR_MISS_REWARD}; speeds: the agent's mean px per control step in those episodes")
+    pose_cols = [c for c in next(iter(summary.values())) if c.startswith(("near_miss_", "success_"))
+                 and not c.endswith("speed_px")]
+    for cols in ([c for c in next(iter(summary.values())) if c not in pose_cols], pose_cols):
+        print(f"{'arm':<20}" + "".join(f"{c:>{len(c) + 2}}" for c in cols))
+        for arm, row in summary.items():
+            print(f"{arm:<20}" + "".join(f"{row[c]:>{len(c) + 2}.3f}" for c in cols))
+    if len(summary) == 2:
+        base, replan = summary["as trained"], summary["re-plan when still"]
+        print(f"re-plan / as trained: far misses {replan['pc_far_miss']:.1f} / {base['pc_far_miss']:.1f} %, "
+              f"p99 {replan['p99_ms'] / base['p99_ms']:.2f}x")
+    print(f"at rest: the last {args.still_steps} actions within {args.still_px} px; speeds: the agent's "
+          f"mean px per control step in those episodes; {MISS_LEGEND}; pose errors: medians at each "
+          f"episode's best coverage; pc_done_by_angle / _position: the near misses that the T turned to "
+          f"the goal angle where it stood / moved to the goal position at its own angle would finish")
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     payload = {"policy_path": str(args.policy_path), "date": date.today().isoformat(),
                "seeds": args.seeds, "episodes_per_seed": args.episodes, "still_steps": args.still_steps,
                "still_px": args.still_px, "summary": summary,
-               "episodes": {arm: [{k: e[k] for k in ("seed", "max_reward", "success", "first_rest",
-                                                      "replans")} for e in eps]
-                            for arm, eps in results.items()}}
+               "episodes": {arm: [{k: v for k, v in e.items() if k not in ("speeds", "call_ms")}
+                                  for e in eps] for arm, eps in results.items()}}
     args.out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
     plot(results, summary, args.out.with_suffix(".png"))
     print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.png')}")

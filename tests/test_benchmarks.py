@@ -242,6 +242,7 @@ def test_stall_probe_replans_a_policy_at_rest_and_counts_its_cost(tmp_path):
     from test_export import stats_for
 
     from lerobot_rdp import RollingDiffusionPolicy
+    from lerobot_rdp.pusht.geometry import PushTGeometry
     from lerobot_rdp.pusht.lerobot_runs import FAR_MISS_REWARD
 
     assert not is_still([np.zeros(2)] * 4, still_steps=5, still_px=1.0)  # too few actions yet
@@ -269,6 +270,35 @@ def test_stall_probe_replans_a_policy_at_rest_and_counts_its_cost(tmp_path):
     assert row["far_miss_speed_px"] == pytest.approx(np.mean(replanned["speeds"])) if far \
         else np.isnan(row["far_miss_speed_px"])
     assert np.isnan(row["success_speed_px"])
+    # The pose kept at the best coverage is the env's own: gym-pusht's coverage of it is the best one.
+    assert PushTGeometry().coverage(np.array(kept["best_block_pose"])) == pytest.approx(kept["best_coverage"])
+    assert kept["max_reward"] == pytest.approx(min(kept["best_coverage"] / 0.95, 1.0))  # gym-pusht's reward
     arms = {"as trained": [kept], "re-plan when still": [replanned]}
     plot(arms, {arm: summarise(eps) for arm, eps in arms.items()}, tmp_path / "probe.png")
     assert (tmp_path / "probe.png").stat().st_size > 0
+
+
+def test_stall_probe_splits_a_near_miss_into_position_and_angle():
+    """A T at its goal position but turned 10 degrees is finished by the goal angle alone, not by the goal
+    position; one moved 20 px at the goal angle is the other way round."""
+    import numpy as np
+    from stall_probe import pose_errors, pose_summary  # benchmarks/, on sys.path
+
+    from lerobot_rdp.pusht.geometry import GOAL_POSE
+
+    at_goal = pose_errors(GOAL_POSE.copy())
+    assert at_goal["position_error_px"] == 0 and at_goal["angle_error_deg"] == pytest.approx(0, abs=1e-9)
+    assert at_goal["coverage_at_goal_angle"] == pytest.approx(1.0)
+    turned = pose_errors(GOAL_POSE + np.array([0.0, 0.0, np.radians(-10.0) + 2 * np.pi]))  # wraps
+    assert turned["angle_error_deg"] == pytest.approx(10.0) and turned["position_error_px"] == 0
+    assert turned["coverage_at_goal_angle"] == pytest.approx(1.0)
+    assert turned["coverage_at_goal_position"] < 0.95
+    moved = pose_errors(GOAL_POSE + np.array([12.0, 16.0, 0.0]))
+    assert moved["position_error_px"] == pytest.approx(20.0)
+    assert moved["coverage_at_goal_position"] == pytest.approx(1.0)
+    assert moved["coverage_at_goal_angle"] < 0.95
+    row = pose_summary([turned, moved, turned])
+    assert row["pc_done_by_angle"] == pytest.approx(200 / 3)
+    assert row["pc_done_by_position"] == pytest.approx(100 / 3)
+    assert row["angle_error_deg"] == pytest.approx(10.0) and row["position_error_px"] == 0
+    assert np.isnan(pose_summary([])["angle_error_deg"])

@@ -29,6 +29,9 @@ STEP_RECORD = re.compile(r"\bstep:(\d+) ")
 NEAR_MISS_REWARD = 0.9
 # An episode whose best reward stayed below this never got the T near its place: a far miss.
 FAR_MISS_REWARD = 0.3
+# The line every benchmark that counts misses prints under its table.
+MISS_LEGEND = (f"pc_near_miss: episodes that failed with a best reward of {NEAR_MISS_REWARD} or more (the T "
+               f"almost in place); pc_far_miss: a best reward below {FAR_MISS_REWARD}")
 
 
 def run_env(offline: bool = True, **extra: str) -> dict[str, str]:
