@@ -31,6 +31,7 @@ heavy beside it.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 from datetime import date
@@ -45,7 +46,7 @@ import torch  # noqa: E402
 from rollout import LoadedPolicy, make_pusht_env, policy_step  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from lerobot_rdp.pusht.geometry import GOAL_POSE, SUCCESS_THRESHOLD, PushTGeometry  # noqa: E402
+from lerobot_rdp.pusht.geometry import GOAL_POSE, PushTGeometry  # noqa: E402
 from lerobot_rdp.pusht.lerobot_runs import MISS_LEGEND, is_far_miss, is_near_miss  # noqa: E402
 
 ARMS = ("as trained", "re-plan when still")
@@ -93,18 +94,24 @@ def play(loaded: LoadedPolicy, env, seed: int, replan: bool, still_steps: int, s
             "best_coverage": best_coverage, "best_block_pose": best_pose.tolist(), **pose_errors(best_pose)}
 
 
-_GEOMETRY: PushTGeometry | None = None
+@functools.cache
+def geometry() -> PushTGeometry:
+    """One goal polygon for every episode."""
+    return PushTGeometry()
+
+
+def succeeds(coverage: float) -> bool:
+    """gym-pusht's success test, for a coverage the env never reached."""
+    return PushTGeometry.reward_and_success(coverage)[1]
 
 
 def pose_errors(pose: np.ndarray) -> dict[str, float]:
     """How far the T at ``pose`` (x, y, angle) is from its goal, and what fixing one part would cover."""
-    global _GEOMETRY
-    _GEOMETRY = _GEOMETRY or PushTGeometry()
     turn = (pose[2] - GOAL_POSE[2] + np.pi) % (2 * np.pi) - np.pi
     return {"position_error_px": float(np.linalg.norm(pose[:2] - GOAL_POSE[:2])),
             "angle_error_deg": float(np.degrees(abs(turn))),
-            "coverage_at_goal_angle": _GEOMETRY.coverage(np.array([pose[0], pose[1], GOAL_POSE[2]])),
-            "coverage_at_goal_position": _GEOMETRY.coverage(np.array([*GOAL_POSE[:2], pose[2]]))}
+            "coverage_at_goal_angle": geometry().coverage(np.array([pose[0], pose[1], GOAL_POSE[2]])),
+            "coverage_at_goal_position": geometry().coverage(np.array([*GOAL_POSE[:2], pose[2]]))}
 
 
 def pose_summary(episodes: list[dict]) -> dict[str, float]:
@@ -114,9 +121,9 @@ def pose_summary(episodes: list[dict]) -> dict[str, float]:
                                            "pc_done_by_position")}
     return {"position_error_px": float(np.median([e["position_error_px"] for e in episodes])),
             "angle_error_deg": float(np.median([e["angle_error_deg"] for e in episodes])),
-            "pc_done_by_angle": 100.0 * float(np.mean([e["coverage_at_goal_angle"] > SUCCESS_THRESHOLD
+            "pc_done_by_angle": 100.0 * float(np.mean([succeeds(e["coverage_at_goal_angle"])
                                                        for e in episodes])),
-            "pc_done_by_position": 100.0 * float(np.mean([e["coverage_at_goal_position"] > SUCCESS_THRESHOLD
+            "pc_done_by_position": 100.0 * float(np.mean([succeeds(e["coverage_at_goal_position"])
                                                           for e in episodes]))}
 
 
@@ -184,9 +191,8 @@ def plot(results: dict[str, list[dict]], summary: dict[str, dict], path: Path) -
     near = [e for e in episodes if is_near_miss(e["max_reward"], e["success"])]
     groups = (("successes", [e for e in episodes if e["success"]], "0.6"),
               ("near misses that the goal angle would finish",
-               [e for e in near if e["coverage_at_goal_angle"] > SUCCESS_THRESHOLD], "C1"),
-              ("the other near misses", [e for e in near if e["coverage_at_goal_angle"] <= SUCCESS_THRESHOLD],
-               "C3"))
+               [e for e in near if succeeds(e["coverage_at_goal_angle"])], "C1"),
+              ("the other near misses", [e for e in near if not succeeds(e["coverage_at_goal_angle"])], "C3"))
     for label, group, color in groups:
         cx.scatter([e["position_error_px"] for e in group], [e["angle_error_deg"] for e in group], s=14,
                    color=color, label=f"{label} ({len(group)})")
