@@ -19,7 +19,9 @@ episodes that failed with the T almost in place, and `pc_far_miss`, those whose 
 place, which tell a policy that gets close from one that sometimes never gets going.
 
 It resumes: run the same command again after a stop and a policy whose training did not finish goes on
-from its last checkpoint (`--resume=true`); evaluations already made are reused. Writes
+from its last checkpoint (`--resume=true`); evaluations already made are reused. A `--steps` run at a
+constant learning rate (RDP's) trains on from its last checkpoint when run again with a larger
+multiple of its checkpoint spacing, such as `--steps 41535 --checkpoints 5` after 24,921 in 3. Writes
 `learning_curve.json` and `learning_curve.png` (avg_max_reward and pc_success against training minutes
 and against steps; bars: spread over seeds, crosses: each seed) under outputs/learning_curve/<variant>/.
 
@@ -139,6 +141,9 @@ def thread_split(name: str, args: argparse.Namespace) -> tuple[list[str], dict[s
     return [], dict(ENV, OMP_NUM_THREADS=str(args.train_threads)) if args.train_threads else ENV
 
 
+CONSTANT_SCHEDULES = ("constant_with_warmup",)  # LeRobot schedules whose rate ignores the budget
+
+
 def plan_path(out: Path, name: str) -> Path:
     return out / f"{name}_plan.json"
 
@@ -149,6 +154,21 @@ def read_plan(out: Path, name: str) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
+def extended_plan(plan: dict, steps: int, train_config: Path) -> dict:
+    """The plan of a fixed-step run trained on to ``steps``. Only a constant learning rate carries over:
+    a schedule that decays over the old budget would jump when stretched to the new one."""
+    if steps < plan["steps"] or steps % plan["save_freq"]:
+        raise SystemExit(f"a run planned for {plan['steps']} steps, a checkpoint every {plan['save_freq']}, "
+                         f"can only go on to a larger multiple of {plan['save_freq']}, not {steps}")
+    if not train_config.exists():
+        raise SystemExit(f"no {train_config} to go on from: train the run to its {plan['steps']} steps first")
+    scheduler = (json.loads(train_config.read_text()).get("scheduler") or {}).get("type")
+    if scheduler not in CONSTANT_SCHEDULES:
+        raise SystemExit(f"the run's learning-rate schedule {scheduler!r} is set by its {plan['steps']}-step "
+                         "budget and cannot be stretched: train a new run with another --out-dir")
+    return {**plan, "steps": steps}
+
+
 def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     """Train ``name`` to its step budget, resuming from its last checkpoint if a run was stopped."""
     split_args, env = thread_split(name, args)
@@ -156,7 +176,11 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     run_dir = out / name
     if plan := read_plan(out, name):
         asked = {"steps": args.steps} if args.steps else {"minutes": args.minutes}
-        if any(plan.get(k) != v for k, v in asked.items()):
+        if args.steps and plan.get("steps") != args.steps and not plan.get("minutes"):
+            plan = extended_plan(plan, args.steps, run_dir / "checkpoints" / "last" / "pretrained_model"
+                                 / "train_config.json")
+            plan_path(out, name).write_text(json.dumps(plan, indent=2))
+        elif any(plan.get(k) != v for k, v in asked.items()):
             planned = f"{plan['steps']} steps" + (f" ({plan['minutes']:g} "
                                                   f"minutes)" if plan.get("minutes") else "")
             raise SystemExit(f"{out} holds a {name} run planned for {planned}, not {asked}: pass another "
@@ -179,7 +203,8 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     log = out / f"{name}_train_part{part}.log"
     if done:
         cfg = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-        run([BIN / "lerobot-train", f"--config_path={cfg}", "--resume=true"], log, env)
+        run([BIN / "lerobot-train", f"--config_path={cfg}", "--resume=true", f"--steps={plan['steps']}"],
+            log, env)
     else:
         shutil.rmtree(run_dir, ignore_errors=True)  # a run stopped before its first checkpoint
         run(train_command([*policy_args, *common_train_args(args, data)], [], run_dir, plan["steps"],

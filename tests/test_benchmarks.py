@@ -61,6 +61,24 @@ def test_learning_curve_times_again_a_calibration_of_another_window(tmp_path):
     assert cached_seconds_per_step(path, [100, 400]) is None  # another window is measured again
 
 
+def test_learning_curve_trains_a_constant_rate_run_on_to_a_larger_multiple_of_its_spacing(tmp_path):
+    """A fixed-step run goes on to more steps only where its checkpoints and learning rate carry over."""
+    from learning_curve import extended_plan  # benchmarks/, on sys.path
+
+    plan = {"minutes": None, "seconds_per_step": None, "steps": 24921, "save_freq": 8307, "train_threads": 1}
+    config = tmp_path / "train_config.json"
+    with pytest.raises(SystemExit, match="no .*train_config.json"):
+        extended_plan(plan, 41535, config)  # nothing trained yet
+    config.write_text(json.dumps({"scheduler": {"type": "constant_with_warmup", "num_warmup_steps": 500}}))
+    assert extended_plan(plan, 41535, config) == {**plan, "steps": 41535}
+    for steps in (16614, 30000):  # fewer steps, or checkpoints off the run's spacing
+        with pytest.raises(SystemExit, match="larger multiple of 8307"):
+            extended_plan(plan, steps, config)
+    config.write_text(json.dumps({"scheduler": {"type": "cosine_annealing_with_warmup"}}))
+    with pytest.raises(SystemExit, match="cannot be stretched"):  # its rate already decayed to zero
+        extended_plan(plan, 41535, config)
+
+
 def test_learning_curve_includes_another_run_on_this_runs_seeds_only(tmp_path):
     """A run evaluated on four seeds is plotted beside a two-seed run on those two seeds' episodes."""
     from learning_curve import included_curves  # benchmarks/, on sys.path
