@@ -167,6 +167,27 @@ def test_resume_is_bit_exact_with_a_private_loader_rng(runs_private_rng):
     assert all(torch.equal(opt_f[k], opt_r[k]) for k in opt_f)
 
 
+@pytest.mark.slow
+def test_a_finished_constant_rate_run_trains_on_to_more_steps(synthetic_dataset, tmp_path):
+    """``--resume=true --steps=N`` past the budget a run finished at, as benchmarks/learning_curve.py
+    trains a fixed-step run on: the step, Adam's counters and the constant rate go on from the
+    checkpoint, and the new budget is saved with the run."""
+    out = tmp_path / "run"
+    run_cli(["lerobot-train", *COMMON, "--policy.scheduler_name=constant",
+             f"--dataset.root={synthetic_dataset}", f"--output_dir={out}", "--steps=2", "--save_freq=2"],
+            cwd=tmp_path)
+    config_path = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    run_cli(["lerobot-train", f"--config_path={config_path}", "--resume=true", "--steps=4"], cwd=tmp_path)
+    ckpts = out / "checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir()) == ["000002", "000004", "last"]
+    step, sched, opt, groups = _state(ckpts / "000004")
+    assert step["step"] == 4 and sched["last_epoch"] == 4
+    assert groups[0]["lr"] == pytest.approx(LR)  # the rate after warm-up, not decayed
+    assert {v.item() for k, v in opt.items() if k.endswith("/step")} == {4.0}
+    assert json.loads((ckpts / "000004" / "pretrained_model" / "train_config.json").read_text())["steps"] == 4
+    assert _max_diff(_weights(ckpts / "000002"), _weights(ckpts / "000004")) > 1e-3
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
