@@ -144,6 +144,11 @@ def thread_split(name: str, args: argparse.Namespace) -> tuple[list[str], dict[s
 CONSTANT_SCHEDULES = ("constant_with_warmup",)  # LeRobot schedules whose rate ignores the budget
 
 
+def last_train_config(run_dir: Path) -> Path:
+    """The train config of a run's last checkpoint: what ``--resume=true`` goes on from."""
+    return run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+
+
 def plan_path(out: Path, name: str) -> Path:
     return out / f"{name}_plan.json"
 
@@ -177,8 +182,7 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     if plan := read_plan(out, name):
         asked = {"steps": args.steps} if args.steps else {"minutes": args.minutes}
         if args.steps and plan.get("steps") != args.steps and not plan.get("minutes"):
-            plan = extended_plan(plan, args.steps, run_dir / "checkpoints" / "last" / "pretrained_model"
-                                 / "train_config.json")
+            plan = extended_plan(plan, args.steps, last_train_config(run_dir))
             plan_path(out, name).write_text(json.dumps(plan, indent=2))
         elif any(plan.get(k) != v for k, v in asked.items()):
             planned = f"{plan['steps']} steps" + (f" ({plan['minutes']:g} "
@@ -202,9 +206,8 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     part = len(list(out.glob(f"{name}_train_part*.log")))
     log = out / f"{name}_train_part{part}.log"
     if done:
-        cfg = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-        run([BIN / "lerobot-train", f"--config_path={cfg}", "--resume=true", f"--steps={plan['steps']}"],
-            log, env)
+        run([BIN / "lerobot-train", f"--config_path={last_train_config(run_dir)}", "--resume=true",
+             f"--steps={plan['steps']}"], log, env)
     else:
         shutil.rmtree(run_dir, ignore_errors=True)  # a run stopped before its first checkpoint
         run(train_command([*policy_args, *common_train_args(args, data)], [], run_dir, plan["steps"],
@@ -287,8 +290,7 @@ def curve(name: str, args: argparse.Namespace, out: Path, raw: bool = False) -> 
 
 def run_settings(run_dir: Path, plan: dict, variant: str) -> str:
     """What the run's training config sets that a reader of the curve needs: lr, draws, EMA, threads."""
-    saved = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    cfg = json.loads(saved.read_text())
+    cfg = json.loads(last_train_config(run_dir).read_text())
     pol = cfg["policy"]
     threads = plan.get("train_threads")  # runs planned before the split was recorded: torch's default
     parts = [f"lr {pol.get('optimizer_lr', '?'):g}",
