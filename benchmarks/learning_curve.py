@@ -8,6 +8,8 @@
     python benchmarks/learning_curve.py --raw-weights   # also score RDP's last checkpoint without EMA
     python benchmarks/learning_curve.py --policies rdp --rdp-arg=--policy.num_noise_draws=4
     python benchmarks/learning_curve.py --no-train --include outputs/learning_curve/other/learning_curve.json
+    python benchmarks/learning_curve.py --policies rdp --steps 24921 --checkpoints 3 --anneal-steps 8307 \
+        --branch-from outputs/learning_curve/other/rdp/checkpoints/016614 --out-dir outputs/learning_curve/a
 
 Each policy is trained with `lerobot-train` on the same imported Push-T data and seed. Its number of
 steps is set from the budget and its speed on this machine (measured by a short calibration run, kept
@@ -21,7 +23,11 @@ place, which tell a policy that gets close from one that sometimes never gets go
 It resumes: run the same command again after a stop and a policy whose training did not finish goes on
 from its last checkpoint (`--resume=true`); evaluations already made are reused. A `--steps` run at a
 constant learning rate (RDP's) trains on from its last checkpoint when run again with a larger
-multiple of its checkpoint spacing, such as `--steps 41535 --checkpoints 5` after 24,921 in 3. Writes
+multiple of its checkpoint spacing, such as `--steps 41535 --checkpoints 5` after 24,921 in 3.
+`--anneal-steps N` ends RDP's constant rate with a linear fall to zero over the last N steps.
+`--branch-from` starts a new run from a checkpoint of another constant-rate run, its minutes counted
+in, so one run can be finished several ways (with an anneal, say) without training its start again:
+the same seed and data give the same first steps a fresh run with that schedule would take. Writes
 `learning_curve.json` and `learning_curve.png` (avg_max_reward and pc_success against training minutes
 and against steps; bars: spread over seeds, crosses: each seed) under outputs/learning_curve/<variant>/.
 
@@ -74,7 +80,8 @@ POLICIES = {
 # RDP recipe fields a curve's label names when a run sets them otherwise than the shipped config.
 RDP_RECIPE_FIELDS = ("loss_weighting", "min_snr_gamma", "noise_shift", "training_times", "p_init",
                      "prediction_type", "noise_schedule", "horizon", "n_obs_steps", "dropout",
-                     "optimizer_name", "optimizer_weight_decay", "observation_noise_std", "ema_power")
+                     "optimizer_name", "optimizer_weight_decay", "observation_noise_std", "ema_power",
+                     "scheduler_decay_steps")
 DEFAULT_SEED = 1000  # every curve trains on this seed unless --seed says otherwise
 CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
 
@@ -89,7 +96,9 @@ def log_times(log: Path) -> tuple[datetime | None, dict[int, datetime]]:
 def checkpoint_minutes(out: Path, name: str) -> dict[int, float]:
     """Training minutes at each checkpoint, over all the parts of a resumed run. A part's time counts up
     to its last checkpoint: work after it was lost and redone by the next part."""
-    minutes, offset = {}, 0.0
+    minutes = {int(k): v for k, v in json.loads(p.read_text()).items()} if (
+        p := branch_minutes_path(out, name)).exists() else {}
+    offset = max(minutes.values(), default=0.0)
     for log in sorted(out.glob(f"{name}_train_part*.log"), key=lambda p: int(p.stem.rsplit("part", 1)[1])):
         start, saved = log_times(log)
         if start is None or not saved:
@@ -149,6 +158,56 @@ def last_train_config(run_dir: Path) -> Path:
     return run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
 
 
+def branch_minutes_path(out: Path, name: str) -> Path:
+    """The training minutes of a branched run's checkpoints from before its branch point."""
+    return out / f"{name}_branch_minutes.json"
+
+
+def anneal_args(plan: dict) -> list[str]:
+    """The lerobot-train arguments that end a constant rate with the plan's linear anneal, if any: on a
+    resume LeRobot takes the schedule from the saved train config, not the policy's preset."""
+    if not (decay := plan.get("anneal_steps")):
+        return []
+    return ["--scheduler.type=constant_then_linear_decay", f"--scheduler.num_decay_steps={decay}",
+            f"--policy.scheduler_decay_steps={decay}"]
+
+
+def branch(name: str, ckpt: Path, args: argparse.Namespace, out: Path) -> dict:
+    """Start ``out``'s run from another run's checkpoint: copy it and that run's earlier checkpoints,
+    their evaluations and minutes, and plan the rest. Only a constant rate can be branched: a decaying
+    one is set by the other run's budget."""
+    ckpt = ckpt.resolve()
+    src_run, step = ckpt.parent.parent, int(ckpt.name) if ckpt.name.isdigit() else -1
+    src_out, save_freq = src_run.parent, args.steps // args.checkpoints
+    config = ckpt / "pretrained_model" / "train_config.json"
+    if not config.exists():
+        raise SystemExit(f"--branch-from {ckpt}: no checkpoint there (a run's checkpoints/<step> folder)")
+    if not 0 < step < args.steps or step % save_freq:
+        raise SystemExit(f"--branch-from step {step} must be below --steps {args.steps} and a multiple of "
+                         f"its checkpoint spacing {save_freq}")
+    scheduler = (json.loads(config.read_text()).get("scheduler") or {}).get("type")
+    if scheduler not in CONSTANT_SCHEDULES:
+        raise SystemExit(f"--branch-from {ckpt}: its schedule {scheduler!r} was set by its own budget")
+    src_plan = read_plan(src_out, src_run.name)
+    minutes = {k: v for k, v in checkpoint_minutes(src_out, src_run.name).items() if k <= step}
+    if step not in minutes:
+        raise SystemExit(f"--branch-from {ckpt}: no training log in {src_out} times it")
+    checkpoints = out / name / "checkpoints"
+    for done in sorted(src_run.glob("checkpoints/[0-9]*")):
+        if int(done.name) <= step:
+            shutil.copytree(done, checkpoints / done.name)
+            copied = checkpoints / done.name / "pretrained_model" / "train_config.json"
+            # the copy's run is this one: resumed with the other run's output_dir, LeRobot would save there
+            copied.write_text(json.dumps({**json.loads(copied.read_text()), "output_dir": str(out / name)},
+                                         indent=4))
+            if (evals := src_out / "eval" / src_run.name / done.name).exists():
+                shutil.copytree(evals, out / "eval" / name / done.name, dirs_exist_ok=True)
+    (checkpoints / "last").symlink_to(ckpt.name)
+    branch_minutes_path(out, name).write_text(json.dumps(minutes, indent=2))
+    return {**src_plan, "minutes": None, "steps": args.steps, "save_freq": save_freq,
+            "branched_from": str(ckpt), "anneal_steps": args.anneal_steps}
+
+
 def plan_path(out: Path, name: str) -> Path:
     return out / f"{name}_plan.json"
 
@@ -159,7 +218,7 @@ def read_plan(out: Path, name: str) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
-def extended_plan(plan: dict, steps: int, train_config: Path) -> dict:
+def extended_plan(plan: dict, steps: int, train_config: Path, anneal_steps: int = 0) -> dict:
     """The plan of a fixed-step run trained on to ``steps``. Only a constant learning rate carries over:
     a schedule that decays over the old budget would jump when stretched to the new one."""
     if steps < plan["steps"] or steps % plan["save_freq"]:
@@ -171,7 +230,7 @@ def extended_plan(plan: dict, steps: int, train_config: Path) -> dict:
     if scheduler not in CONSTANT_SCHEDULES:
         raise SystemExit(f"the run's learning-rate schedule {scheduler!r} is set by its {plan['steps']}-step "
                          "budget and cannot be stretched: train a new run with another --out-dir")
-    return {**plan, "steps": steps}
+    return {**plan, "steps": steps, "anneal_steps": anneal_steps or None}
 
 
 def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
@@ -182,13 +241,22 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     if plan := read_plan(out, name):
         asked = {"steps": args.steps} if args.steps else {"minutes": args.minutes}
         if args.steps and plan.get("steps") != args.steps and not plan.get("minutes"):
-            plan = extended_plan(plan, args.steps, last_train_config(run_dir))
+            plan = extended_plan(plan, args.steps, last_train_config(run_dir), args.anneal_steps)
             plan_path(out, name).write_text(json.dumps(plan, indent=2))
+        elif (plan.get("anneal_steps") or 0) != (args.anneal_steps if name == "rdp" else 0):
+            raise SystemExit(f"{out} holds a {name} run planned with --anneal-steps "
+                             f"{plan.get('anneal_steps') or 0}, not {args.anneal_steps}: pass the same, or "
+                             "another --out-dir")
         elif any(plan.get(k) != v for k, v in asked.items()):
             planned = f"{plan['steps']} steps" + (f" ({plan['minutes']:g} "
                                                   f"minutes)" if plan.get("minutes") else "")
             raise SystemExit(f"{out} holds a {name} run planned for {planned}, not {asked}: pass another "
                              "--out-dir, or the same budget to resume it")
+    elif args.branch_from:
+        if (out / name).exists():
+            raise SystemExit(f"{out / name} holds an unplanned run: move it away or pass another --out-dir")
+        plan = branch(name, args.branch_from, args, out)
+        plan_path(out, name).write_text(json.dumps(plan, indent=2))
     else:
         if args.steps:  # a fixed step count: no calibration, the minutes are what the run takes
             seconds, steps = None, args.steps
@@ -198,7 +266,8 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
                         int(args.minutes * 60 / seconds) // args.checkpoints * args.checkpoints)
         plan = {"minutes": None if args.steps else args.minutes, "seconds_per_step": seconds, "steps": steps,
                 "save_freq": steps // args.checkpoints,
-                "train_threads": args.train_threads or None}  # DP's OMP_NUM_THREADS is in no train config
+                "train_threads": args.train_threads or None,  # DP's OMP_NUM_THREADS is in no train config
+                "anneal_steps": args.anneal_steps if name == "rdp" else None}
         plan_path(out, name).write_text(json.dumps(plan, indent=2))
     done = sorted(int(p.name) for p in (run_dir / "checkpoints").glob("[0-9]*")) if run_dir.exists() else []
     if done and done[-1] >= plan["steps"]:
@@ -207,9 +276,11 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     log = out / f"{name}_train_part{part}.log"
     if done:
         run([BIN / "lerobot-train", f"--config_path={last_train_config(run_dir)}", "--resume=true",
-             f"--steps={plan['steps']}"], log, env)
+             f"--steps={plan['steps']}", f"--output_dir={run_dir}", *anneal_args(plan)], log, env)
     else:
         shutil.rmtree(run_dir, ignore_errors=True)  # a run stopped before its first checkpoint
+        if plan.get("anneal_steps"):
+            policy_args = [*policy_args, f"--policy.scheduler_decay_steps={plan['anneal_steps']}"]
         run(train_command([*policy_args, *common_train_args(args, data)], [], run_dir, plan["steps"],
                           plan["save_freq"], "--log_freq=100"), log, env)
 
@@ -377,6 +448,11 @@ def main() -> None:
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[1000, 2000])
     p.add_argument("--rdp-arg", action="append", default=[], metavar="ARG",
                    help="an extra lerobot-train argument for RDP, e.g. --rdp-arg=--policy.num_noise_draws=4")
+    p.add_argument("--anneal-steps", type=int, default=0, metavar="N",
+                   help="end RDP's constant learning rate with a linear fall to zero over the last N steps")
+    p.add_argument("--branch-from", type=Path, default=None, metavar="CHECKPOINT",
+                   help="start a new --steps run (in a new --out-dir) from this checkpoint of another "
+                        "constant-rate run, e.g. .../rdp/checkpoints/016614, to finish it another way")
     p.add_argument("--raw-weights", action="store_true",
                    help="also evaluate the raw (non-EMA) weights of RDP's last checkpoint")
     p.add_argument("--no-train", action="store_true", help="only evaluate and plot what is there")
@@ -390,6 +466,11 @@ def main() -> None:
     args = p.parse_args()
     if args.steps is not None and (args.steps < args.checkpoints or args.steps % args.checkpoints):
         p.error(f"--steps {args.steps} must be a positive multiple of --checkpoints {args.checkpoints}")
+    if (args.branch_from or args.anneal_steps) and (not args.steps or args.policies != ["rdp"]):
+        p.error("--branch-from and --anneal-steps need --steps and --policies rdp: they change RDP's "
+                "constant rate")
+    if not 0 <= args.anneal_steps < (args.steps or 1):
+        p.error(f"--anneal-steps {args.anneal_steps} must be >= 0 and below --steps")
     if not 0 < args.calibration_steps[0] < args.calibration_steps[1]:
         p.error(f"--calibration-steps {args.calibration_steps}: FIRST must be positive and below LAST")
 

@@ -70,13 +70,61 @@ def test_learning_curve_trains_a_constant_rate_run_on_to_a_larger_multiple_of_it
     with pytest.raises(SystemExit, match="no .*train_config.json"):
         extended_plan(plan, 41535, config)  # nothing trained yet
     config.write_text(json.dumps({"scheduler": {"type": "constant_with_warmup", "num_warmup_steps": 500}}))
-    assert extended_plan(plan, 41535, config) == {**plan, "steps": 41535}
+    assert extended_plan(plan, 41535, config) == {**plan, "steps": 41535, "anneal_steps": None}
+    assert extended_plan(plan, 41535, config, 8307)["anneal_steps"] == 8307  # it may end with an anneal
     for steps in (16614, 30000):  # fewer steps, or checkpoints off the run's spacing
         with pytest.raises(SystemExit, match="larger multiple of 8307"):
             extended_plan(plan, steps, config)
     config.write_text(json.dumps({"scheduler": {"type": "cosine_annealing_with_warmup"}}))
     with pytest.raises(SystemExit, match="cannot be stretched"):  # its rate already decayed to zero
         extended_plan(plan, 41535, config)
+
+
+def _finished_run(out: Path, scheduler: str) -> Path:
+    """A run's folder as learning_curve.py leaves it: checkpoints, their evaluations, its log and plan."""
+    run = out / "rdp"
+    for step in (10, 20, 30):
+        model = run / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        model.mkdir(parents=True)
+        (model / "train_config.json").write_text(json.dumps({"output_dir": str(run), "steps": 30,
+                                                             "scheduler": {"type": scheduler}}))
+        (out / "eval" / "rdp" / f"{step:06d}" / "seed1000_ep50").mkdir(parents=True)
+    (run / "checkpoints" / "last").symlink_to("000030")
+    (out / "rdp_train_part0.log").write_text("".join(
+        f"INFO 2026-12-23 10:{m:02d}:00 ot_train.py:687 Checkpoint policy after step {s}\n"
+        for s, m in ((0, 0), (10, 5), (20, 10), (30, 15))).replace("after step 0", "start"))
+    (out / "rdp_plan.json").write_text(json.dumps({"steps": 30, "save_freq": 10, "train_threads": 1}))
+    return run
+
+
+def test_learning_curve_branches_a_new_run_from_another_runs_checkpoint(tmp_path):
+    """A branch starts from a copy of the checkpoint, the earlier ones, their evaluations and minutes; its
+    copies save into the new run, and the run it came from is left as it was."""
+    import argparse
+
+    from learning_curve import branch, checkpoint_minutes  # benchmarks/, on sys.path
+
+    source = _finished_run(tmp_path / "a", "constant_with_warmup")
+    before = sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "a").rglob("*"))
+    out, args = tmp_path / "b", argparse.Namespace(steps=30, checkpoints=3, anneal_steps=10)
+    plan = branch("rdp", source / "checkpoints" / "000020", args, out)
+    assert plan == {"steps": 30, "save_freq": 10, "train_threads": 1, "minutes": None, "anneal_steps": 10,
+                    "branched_from": str((source / "checkpoints" / "000020").resolve())}
+    ckpts = out / "rdp" / "checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir()) == ["000010", "000020", "last"]
+    assert (ckpts / "last").resolve() == (ckpts / "000020").resolve()
+    for step in ("000010", "000020"):
+        saved = json.loads((ckpts / step / "pretrained_model" / "train_config.json").read_text())
+        assert saved["output_dir"] == str(out / "rdp")
+        assert (out / "eval" / "rdp" / step / "seed1000_ep50").is_dir()
+    assert checkpoint_minutes(out, "rdp") == {10: 5.0, 20: 10.0}
+    assert sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "a").rglob("*")) == before
+    with pytest.raises(SystemExit, match="multiple of its checkpoint spacing"):
+        branch("rdp", source / "checkpoints" / "000020", argparse.Namespace(steps=30, checkpoints=2,
+                                                                            anneal_steps=10), tmp_path / "c")
+    cosine = _finished_run(tmp_path / "d", "cosine_annealing_with_warmup")
+    with pytest.raises(SystemExit, match="set by its own budget"):
+        branch("rdp", cosine / "checkpoints" / "000020", args, tmp_path / "e")
 
 
 def test_learning_curve_includes_another_run_on_this_runs_seeds_only(tmp_path):

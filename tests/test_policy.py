@@ -233,13 +233,15 @@ def test_inference_history_is_stacked_as_in_training():
         torch.testing.assert_close(seen[-1], want, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("name", ["cosine", "constant"])
+@pytest.mark.parametrize("name", ["cosine", "constant", "constant, then linear"])
 def test_learning_rate_schedules(name):
-    """After the warm-up, `cosine` decays to zero by the last step and `constant` stays at the peak."""
-    steps, warmup = 40, 10
+    """After the warm-up, `cosine` decays to zero by the last step and `constant` stays at the peak, or
+    with `scheduler_decay_steps` falls linearly to zero over the last steps."""
+    steps, warmup, decay = 40, 10, 10
     opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1.0)
-    sched = small_config(scheduler_name=name,
-                         scheduler_warmup_steps=warmup).get_scheduler_preset().build(opt, steps)
+    extra = {"scheduler_decay_steps": decay} if name.endswith("linear") else {}
+    sched = small_config(scheduler_name=name.split(",")[0], scheduler_warmup_steps=warmup,
+                         **extra).get_scheduler_preset().build(opt, steps)
     lrs = []
     for _ in range(steps):
         lrs.append(opt.param_groups[0]["lr"])
@@ -249,9 +251,20 @@ def test_learning_rate_schedules(name):
     after = lrs[warmup:]
     if name == "constant":
         assert after == pytest.approx([1.0] * len(after))
+    elif name.endswith("linear"):  # 1 up to the anneal's first step, then down by 1/decay a step
+        assert after == pytest.approx([1.0] * (steps - warmup - decay + 1) + [k / decay for k in
+                                                                              range(decay - 1, 0, -1)])
     else:
         assert after[0] == pytest.approx(1.0) and all(a > b for a,
                                                       b in itertools.pairwise(after)) and after[-1] < 0.01
+
+
+def test_an_anneal_longer_than_the_run_is_refused():
+    opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1.0)
+    preset = small_config(scheduler_name="constant", scheduler_warmup_steps=10,
+                          scheduler_decay_steps=40).get_scheduler_preset()
+    with pytest.raises(ValueError, match="do not fit in 40 training steps"):
+        preset.build(opt, 40)
 
 
 @pytest.mark.parametrize(("name", "want"), [("adam", 0.9), ("adamw", 0.95)])

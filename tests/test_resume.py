@@ -188,6 +188,29 @@ def test_a_finished_constant_rate_run_trains_on_to_more_steps(synthetic_dataset,
     assert _max_diff(_weights(ckpts / "000002"), _weights(ckpts / "000004")) > 1e-3
 
 
+
+def test_a_constant_rate_run_ends_with_a_linear_anneal_when_resumed_with_the_decay_schedule(
+        synthetic_dataset, tmp_path):
+    """A constant-rate run resumed with ``--scheduler.type=constant_then_linear_decay`` and a new end
+    keeps its rate until the anneal starts and reaches zero at the last step, as a cosine run ends,
+    and the checkpoint records the schedule it was trained to."""
+    out = tmp_path / "run"
+    run_cli(["lerobot-train", *COMMON, "--policy.scheduler_name=constant",
+             f"--dataset.root={synthetic_dataset}", f"--output_dir={out}", "--steps=2", "--save_freq=2"],
+            cwd=tmp_path)
+    config_path = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    run_cli(["lerobot-train", f"--config_path={config_path}", "--resume=true", "--steps=6",
+             "--scheduler.type=constant_then_linear_decay", "--scheduler.num_decay_steps=2"], cwd=tmp_path)
+    ckpts = out / "checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir()) == ["000002", "000004", "000006", "last"]
+    assert _state(ckpts / "000004")[3][0]["lr"] == pytest.approx(LR)  # the anneal starts at step 4
+    step, sched, _, groups = _state(ckpts / "000006")
+    assert step["step"] == 6 and sched["last_epoch"] == 6 and groups[0]["lr"] == 0.0
+    saved = json.loads((ckpts / "000006" / "pretrained_model" / "train_config.json").read_text())
+    assert saved["scheduler"] == {"type": "constant_then_linear_decay", "num_warmup_steps": WARMUP,
+                                  "num_decay_steps": 2}
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

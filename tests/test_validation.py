@@ -30,6 +30,8 @@ from lerobot_rdp import RollingDiffusionPolicy
         ({"min_snr_gamma": 0.0}, "min_snr_gamma"),
         ({"min_snr_gamma": float("inf")}, "min_snr_gamma"),
         ({"scheduler_name": "linear"}, "scheduler_name"),
+        ({"scheduler_decay_steps": -1, "scheduler_name": "constant"}, "scheduler_decay_steps"),
+        ({"scheduler_decay_steps": 100, "scheduler_name": "cosine"}, "already decays"),
         ({"optimizer_name": "sgd"}, "optimizer_name"),
         ({"optimizer_weight_decay": -1e-3}, "optimizer_weight_decay"),
         ({"optimizer_weight_decay": float("nan")}, "optimizer_weight_decay"),

@@ -19,6 +19,7 @@ from lerobot.optim.schedulers import (
 )
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from .lr_schedules import ConstantThenLinearDecaySchedulerConfig
 from .rolling_scheduler import check_choice, check_noise_shift, check_schedule_and_target
 
 LOSS_WEIGHTINGS = ("none", "min_snr")
@@ -127,6 +128,8 @@ class RollingDiffusionConfig(PreTrainedConfig):
         scheduler_name: the learning rate after the linear warm-up of ``scheduler_warmup_steps``:
             ``"cosine"`` down to zero at the last step, or ``"constant"`` at ``optimizer_lr``.
         scheduler_warmup_steps: steps of the linear warm-up from zero to ``optimizer_lr``.
+        scheduler_decay_steps: with ``"constant"``, the last steps of training over which the rate falls
+            linearly to zero, the end a cosine gets without its fixed budget (0: none).
     """
 
     # Inputs / output structure.
@@ -203,6 +206,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     optimizer_weight_decay: float = 1e-6
     scheduler_name: str = "cosine"
     scheduler_warmup_steps: int = 500
+    scheduler_decay_steps: int = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -258,6 +262,11 @@ class RollingDiffusionConfig(PreTrainedConfig):
         self._check_choice("on_nonfinite_observation", NONFINITE_POLICIES)
         self._check_choice("feedforward_activation", FEEDFORWARD_ACTIVATIONS)
         self._check_choice("scheduler_name", SCHEDULERS)
+        if self.scheduler_decay_steps < 0:
+            raise ValueError(f"`scheduler_decay_steps` must be >= 0, got {self.scheduler_decay_steps}.")
+        if self.scheduler_decay_steps and self.scheduler_name != "constant":
+            raise ValueError(f"`scheduler_decay_steps` anneals a constant rate; the {self.scheduler_name!r} "
+                             "schedule already decays. Set `scheduler_name=constant` or drop it.")
         self._check_choice("optimizer_name", OPTIMIZERS)
         self._check_finite_nonnegative("optimizer_weight_decay")
         if not self.vision_backbone.startswith("resnet"):
@@ -304,10 +313,14 @@ class RollingDiffusionConfig(PreTrainedConfig):
 
     def get_scheduler_preset(
         self,
-    ) -> CosineAnnealingWithWarmupSchedulerConfig | ConstantWithWarmupSchedulerConfig:
+    ) -> (CosineAnnealingWithWarmupSchedulerConfig | ConstantWithWarmupSchedulerConfig
+          | ConstantThenLinearDecaySchedulerConfig):
         """Linear warm-up, then ``"cosine"`` to zero over the rest of training (the curve of diffusers'
         ``cosine`` schedule, which Diffusion Policy uses, built by LeRobot without diffusers) or
-        ``"constant"``, leaving the averaging to the EMA."""
+        ``"constant"``, leaving the averaging to the EMA, with an optional linear anneal at the end."""
+        if self.scheduler_name == "constant" and self.scheduler_decay_steps:
+            return ConstantThenLinearDecaySchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps,
+                                                          num_decay_steps=self.scheduler_decay_steps)
         if self.scheduler_name == "constant":
             return ConstantWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
         return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
