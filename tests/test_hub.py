@@ -278,6 +278,10 @@ def test_model_card_renders_without_network(monkeypatch):
     card = RollingDiffusionPolicy(small_config(scheduler_name="constant", scheduler_warmup_steps=20)
                                   ).generate_model_card("lerobot/pusht", "rolling_diffusion", None, None)
     assert "| Learning rate (constant after 20 warm-up steps) |" in card.text
+    card = RollingDiffusionPolicy(small_config(scheduler_name="constant", scheduler_decay_steps=300)
+                                  ).generate_model_card("lerobot/pusht", "rolling_diffusion", None, None)
+    assert "| Learning rate (constant after 500 warm-up steps, then linear to zero over the last 300) |" \
+        in card.text
 
 
 def test_card_of_another_task_states_its_own_facts_only():

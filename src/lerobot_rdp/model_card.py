@@ -141,7 +141,7 @@ avg_max_reward and **{{ "%.1f" | format(evaluation.pc_success) }} %** success ov
 | Denoiser | transformer, dim {{ rdp.dim_model }}, {{ rdp.n_layers }} layers, {{ rdp.n_heads }} heads, {{ rdp.feedforward_activation }} |
 | Weights | {% if rdp.use_ema %}exponential moving average of the training weights (power {{ rdp.ema_power }}, max decay {{ rdp.ema_max_decay }}){% else %}the training weights (no EMA){% endif %} |
 | (time, noise) draws per window in training | {{ rdp.num_noise_draws }} |
-| Learning rate ({{ rdp.scheduler_name }} after {{ rdp.scheduler_warmup_steps }} warm-up steps) | {{ rdp.optimizer_lr }} |
+| Learning rate ({{ rdp.scheduler_name }} after {{ rdp.scheduler_warmup_steps }} warm-up steps{% if rdp.scheduler_decay_steps %}, then linear to zero over the last {{ rdp.scheduler_decay_steps }}{% endif %}) | {{ rdp.optimizer_lr }} |
 {% if rdp.training_threads %}| Torch threads in training (`training_threads`) | {{ rdp.training_threads }} |
 {% endif %}{% if rdp.image %}| Vision backbone | {{ rdp.vision_backbone }}{% if rdp.use_group_norm %} (GroupNorm){% endif %} |
 {% endif %}{% if rdp.num_parameters %}| Parameters | {{ "{:,}".format(rdp.num_parameters) }} |
@@ -202,7 +202,7 @@ def rdp_context(cfg: RollingDiffusionConfig) -> dict[str, Any]:
              "noise_schedule", "noise_shift", "n_obs_steps", "n_action_steps", "dim_model", "n_layers", "n_heads",
              "feedforward_activation", "vision_backbone", "use_group_norm", "use_ema", "ema_power",
              "ema_max_decay", "num_noise_draws", "optimizer_lr", "scheduler_name", "scheduler_warmup_steps",
-             "training_threads")
+             "scheduler_decay_steps", "training_threads")
     ctx = {name: getattr(cfg, name) for name in names}
     ctx["image"] = bool(cfg.image_features)
     ctx["env_state"] = cfg.env_state_feature is not None
