@@ -26,8 +26,9 @@ constant learning rate (RDP's) trains on from its last checkpoint when run again
 multiple of its checkpoint spacing, such as `--steps 41535 --checkpoints 5` after 24,921 in 3.
 `--anneal-steps N` ends RDP's constant rate with a linear fall to zero over the last N steps.
 `--branch-from` starts a new run from a checkpoint of another constant-rate run, its minutes counted
-in, so one run can be finished several ways (with an anneal, say) without training its start again:
-the same seed and data give the same first steps a fresh run with that schedule would take. Writes
+in, so one run can be finished several ways (with an anneal, or `--rdp-arg` training settings such as
+`--policy.ema_power`) without training its start again: the same seed and data give the same first
+steps a fresh run with that schedule would take. Writes
 `learning_curve.json` and `learning_curve.png` (avg_max_reward and pc_success against training minutes
 and against steps; bars: spread over seeds, crosses: each seed) under outputs/learning_curve/<variant>/.
 
@@ -205,7 +206,7 @@ def branch(name: str, ckpt: Path, args: argparse.Namespace, out: Path) -> dict:
     (checkpoints / "last").symlink_to(ckpt.name)
     branch_minutes_path(out, name).write_text(json.dumps(minutes, indent=2))
     return {**src_plan, "minutes": None, "steps": args.steps, "save_freq": save_freq,
-            "branched_from": str(ckpt), "anneal_steps": args.anneal_steps}
+            "branched_from": str(ckpt), "anneal_steps": args.anneal_steps, "resume_args": args.rdp_arg}
 
 
 def plan_path(out: Path, name: str) -> Path:
@@ -276,7 +277,8 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     log = out / f"{name}_train_part{part}.log"
     if done:
         run([BIN / "lerobot-train", f"--config_path={last_train_config(run_dir)}", "--resume=true",
-             f"--steps={plan['steps']}", f"--output_dir={run_dir}", *anneal_args(plan)], log, env)
+             f"--steps={plan['steps']}", f"--output_dir={run_dir}", *anneal_args(plan),
+             *plan.get("resume_args", [])], log, env)
     else:
         shutil.rmtree(run_dir, ignore_errors=True)  # a run stopped before its first checkpoint
         if plan.get("anneal_steps"):

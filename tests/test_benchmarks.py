@@ -106,10 +106,12 @@ def test_learning_curve_branches_a_new_run_from_another_runs_checkpoint(tmp_path
 
     source = _finished_run(tmp_path / "a", "constant_with_warmup")
     before = sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "a").rglob("*"))
-    out, args = tmp_path / "b", argparse.Namespace(steps=30, checkpoints=3, anneal_steps=10)
+    out = tmp_path / "b"
+    args = argparse.Namespace(steps=30, checkpoints=3, anneal_steps=10, rdp_arg=["--policy.ema_power=0.7"])
     plan = branch("rdp", source / "checkpoints" / "000020", args, out)
     assert plan == {"steps": 30, "save_freq": 10, "train_threads": 1, "minutes": None, "anneal_steps": 10,
-                    "branched_from": str((source / "checkpoints" / "000020").resolve())}
+                    "branched_from": str((source / "checkpoints" / "000020").resolve()),
+                    "resume_args": ["--policy.ema_power=0.7"]}  # what the branch's resumes pass on
     ckpts = out / "rdp" / "checkpoints"
     assert sorted(p.name for p in ckpts.iterdir()) == ["000010", "000020", "last"]
     assert (ckpts / "last").resolve() == (ckpts / "000020").resolve()
@@ -120,8 +122,8 @@ def test_learning_curve_branches_a_new_run_from_another_runs_checkpoint(tmp_path
     assert checkpoint_minutes(out, "rdp") == {10: 5.0, 20: 10.0}
     assert sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "a").rglob("*")) == before
     with pytest.raises(SystemExit, match="multiple of its checkpoint spacing"):
-        branch("rdp", source / "checkpoints" / "000020", argparse.Namespace(steps=30, checkpoints=2,
-                                                                            anneal_steps=10), tmp_path / "c")
+        branch("rdp", source / "checkpoints" / "000020", argparse.Namespace(
+            steps=30, checkpoints=2, anneal_steps=10, rdp_arg=[]), tmp_path / "c")
     cosine = _finished_run(tmp_path / "d", "cosine_annealing_with_warmup")
     with pytest.raises(SystemExit, match="set by its own budget"):
         branch("rdp", cosine / "checkpoints" / "000020", args, tmp_path / "e")
