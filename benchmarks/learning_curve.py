@@ -206,7 +206,8 @@ def branch(name: str, ckpt: Path, args: argparse.Namespace, out: Path) -> dict:
     (checkpoints / "last").symlink_to(ckpt.name)
     branch_minutes_path(out, name).write_text(json.dumps(minutes, indent=2))
     return {**src_plan, "minutes": None, "steps": args.steps, "save_freq": save_freq,
-            "branched_from": str(ckpt), "anneal_steps": args.anneal_steps, "resume_args": args.rdp_arg}
+            "branched_from": str(ckpt.relative_to(REPO) if ckpt.is_relative_to(REPO) else ckpt),
+            "anneal_steps": args.anneal_steps, "resume_args": args.rdp_arg}
 
 
 def plan_path(out: Path, name: str) -> Path:
