@@ -211,6 +211,21 @@ def test_a_constant_rate_run_ends_with_a_linear_anneal_when_resumed_with_the_dec
                                   "num_decay_steps": 2}
 
 
+
+def test_a_fresh_run_with_scheduler_decay_steps_anneals_its_last_steps(synthetic_dataset, tmp_path):
+    """``--policy.scheduler_decay_steps`` on a new run: the policy's preset is the plugin's schedule,
+    the saved train config names it (so a resume parses it back), and the rate ends at zero."""
+    out = tmp_path / "run"
+    run_cli(["lerobot-train", *COMMON, "--policy.scheduler_name=constant", "--policy.scheduler_decay_steps=2",
+             f"--dataset.root={synthetic_dataset}", f"--output_dir={out}", "--steps=4", "--save_freq=2"],
+            cwd=tmp_path)
+    ckpts = out / "checkpoints"
+    assert _state(ckpts / "000002")[3][0]["lr"] == pytest.approx(LR)
+    assert _state(ckpts / "000004")[3][0]["lr"] == 0.0
+    saved = json.loads((ckpts / "000004" / "pretrained_model" / "train_config.json").read_text())
+    assert saved["scheduler"]["type"] == "constant_then_linear_decay"
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
