@@ -48,6 +48,7 @@ from pathlib import Path
 from baselines import DP_ARGS, DP_CHI_ARGS
 
 from lerobot_rdp.configuration_rolling_diffusion import RollingDiffusionConfig
+from lerobot_rdp.lr_schedules import CONSTANT_THEN_LINEAR_DECAY
 from lerobot_rdp.pusht.lerobot_runs import (
     BIN,
     MISS_LEGEND,
@@ -154,9 +155,19 @@ def thread_split(name: str, args: argparse.Namespace) -> tuple[list[str], dict[s
 CONSTANT_SCHEDULES = ("constant_with_warmup",)  # LeRobot schedules whose rate ignores the budget
 
 
+def train_config(ckpt_dir: Path) -> Path:
+    """The train config a checkpoint (``<run>/checkpoints/<step>``) was saved with."""
+    return ckpt_dir / "pretrained_model" / "train_config.json"
+
+
 def last_train_config(run_dir: Path) -> Path:
     """The train config of a run's last checkpoint: what ``--resume=true`` goes on from."""
-    return run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    return train_config(run_dir / "checkpoints" / "last")
+
+
+def schedule_of(config: Path) -> str | None:
+    """The LeRobot learning-rate schedule a train config names."""
+    return (json.loads(config.read_text()).get("scheduler") or {}).get("type")
 
 
 def branch_minutes_path(out: Path, name: str) -> Path:
@@ -169,7 +180,7 @@ def anneal_args(plan: dict) -> list[str]:
     resume LeRobot takes the schedule from the saved train config, not the policy's preset."""
     if not (decay := plan.get("anneal_steps")):
         return []
-    return ["--scheduler.type=constant_then_linear_decay", f"--scheduler.num_decay_steps={decay}",
+    return [f"--scheduler.type={CONSTANT_THEN_LINEAR_DECAY}", f"--scheduler.num_decay_steps={decay}",
             f"--policy.scheduler_decay_steps={decay}"]
 
 
@@ -180,14 +191,13 @@ def branch(name: str, ckpt: Path, args: argparse.Namespace, out: Path) -> dict:
     ckpt = ckpt.resolve()
     src_run, step = ckpt.parent.parent, int(ckpt.name) if ckpt.name.isdigit() else -1
     src_out, save_freq = src_run.parent, args.steps // args.checkpoints
-    config = ckpt / "pretrained_model" / "train_config.json"
+    config = train_config(ckpt)
     if not config.exists():
         raise SystemExit(f"--branch-from {ckpt}: no checkpoint there (a run's checkpoints/<step> folder)")
     if not 0 < step < args.steps or step % save_freq:
         raise SystemExit(f"--branch-from step {step} must be below --steps {args.steps} and a multiple of "
                          f"its checkpoint spacing {save_freq}")
-    scheduler = (json.loads(config.read_text()).get("scheduler") or {}).get("type")
-    if scheduler not in CONSTANT_SCHEDULES:
+    if (scheduler := schedule_of(config)) not in CONSTANT_SCHEDULES:
         raise SystemExit(f"--branch-from {ckpt}: its schedule {scheduler!r} was set by its own budget")
     src_plan = read_plan(src_out, src_run.name)
     minutes = {k: v for k, v in checkpoint_minutes(src_out, src_run.name).items() if k <= step}
@@ -197,7 +207,7 @@ def branch(name: str, ckpt: Path, args: argparse.Namespace, out: Path) -> dict:
     for done in sorted(src_run.glob("checkpoints/[0-9]*")):
         if int(done.name) <= step:
             shutil.copytree(done, checkpoints / done.name)
-            copied = checkpoints / done.name / "pretrained_model" / "train_config.json"
+            copied = train_config(checkpoints / done.name)
             # the copy's run is this one: resumed with the other run's output_dir, LeRobot would save there
             copied.write_text(json.dumps({**json.loads(copied.read_text()), "output_dir": str(out / name)},
                                          indent=4))
@@ -220,16 +230,15 @@ def read_plan(out: Path, name: str) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
-def extended_plan(plan: dict, steps: int, train_config: Path, anneal_steps: int = 0) -> dict:
+def extended_plan(plan: dict, steps: int, config: Path, anneal_steps: int = 0) -> dict:
     """The plan of a fixed-step run trained on to ``steps``. Only a constant learning rate carries over:
     a schedule that decays over the old budget would jump when stretched to the new one."""
     if steps < plan["steps"] or steps % plan["save_freq"]:
         raise SystemExit(f"a run planned for {plan['steps']} steps, a checkpoint every {plan['save_freq']}, "
                          f"can only go on to a larger multiple of {plan['save_freq']}, not {steps}")
-    if not train_config.exists():
-        raise SystemExit(f"no {train_config} to go on from: train the run to its {plan['steps']} steps first")
-    scheduler = (json.loads(train_config.read_text()).get("scheduler") or {}).get("type")
-    if scheduler not in CONSTANT_SCHEDULES:
+    if not config.exists():
+        raise SystemExit(f"no {config} to go on from: train the run to its {plan['steps']} steps first")
+    if (scheduler := schedule_of(config)) not in CONSTANT_SCHEDULES:
         raise SystemExit(f"the run's learning-rate schedule {scheduler!r} is set by its {plan['steps']}-step "
                          "budget and cannot be stretched: train a new run with another --out-dir")
     return {**plan, "steps": steps, "anneal_steps": anneal_steps or None}
@@ -245,7 +254,7 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
         if args.steps and plan.get("steps") != args.steps and not plan.get("minutes"):
             plan = extended_plan(plan, args.steps, last_train_config(run_dir), args.anneal_steps)
             plan_path(out, name).write_text(json.dumps(plan, indent=2))
-        elif (plan.get("anneal_steps") or 0) != (args.anneal_steps if name == "rdp" else 0):
+        elif (plan.get("anneal_steps") or 0) != args.anneal_steps:
             raise SystemExit(f"{out} holds a {name} run planned with --anneal-steps "
                              f"{plan.get('anneal_steps') or 0}, not {args.anneal_steps}: pass the same, or "
                              "another --out-dir")
@@ -269,7 +278,7 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
         plan = {"minutes": None if args.steps else args.minutes, "seconds_per_step": seconds, "steps": steps,
                 "save_freq": steps // args.checkpoints,
                 "train_threads": args.train_threads or None,  # DP's OMP_NUM_THREADS is in no train config
-                "anneal_steps": args.anneal_steps if name == "rdp" else None}
+                "anneal_steps": args.anneal_steps or None}
         plan_path(out, name).write_text(json.dumps(plan, indent=2))
     done = sorted(int(p.name) for p in (run_dir / "checkpoints").glob("[0-9]*")) if run_dir.exists() else []
     if done and done[-1] >= plan["steps"]:

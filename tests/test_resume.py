@@ -167,16 +167,20 @@ def test_resume_is_bit_exact_with_a_private_loader_rng(runs_private_rng):
     assert all(torch.equal(opt_f[k], opt_r[k]) for k in opt_f)
 
 
+def _two_constant_rate_steps(data: Path, tmp_path: Path) -> tuple[Path, Path]:
+    """A finished 2-step run at a constant rate: its folder and the train config a resume goes on from."""
+    out = tmp_path / "run"
+    run_cli(["lerobot-train", *COMMON, "--policy.scheduler_name=constant", f"--dataset.root={data}",
+             f"--output_dir={out}", "--steps=2", "--save_freq=2"], cwd=tmp_path)
+    return out, out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+
+
 @pytest.mark.slow
 def test_a_finished_constant_rate_run_trains_on_to_more_steps(synthetic_dataset, tmp_path):
     """``--resume=true --steps=N`` past the budget a run finished at, as benchmarks/learning_curve.py
     trains a fixed-step run on: the step, Adam's counters and the constant rate go on from the
     checkpoint, and the new budget is saved with the run."""
-    out = tmp_path / "run"
-    run_cli(["lerobot-train", *COMMON, "--policy.scheduler_name=constant",
-             f"--dataset.root={synthetic_dataset}", f"--output_dir={out}", "--steps=2", "--save_freq=2"],
-            cwd=tmp_path)
-    config_path = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    out, config_path = _two_constant_rate_steps(synthetic_dataset, tmp_path)
     run_cli(["lerobot-train", f"--config_path={config_path}", "--resume=true", "--steps=4"], cwd=tmp_path)
     ckpts = out / "checkpoints"
     assert sorted(p.name for p in ckpts.iterdir()) == ["000002", "000004", "last"]
@@ -189,16 +193,13 @@ def test_a_finished_constant_rate_run_trains_on_to_more_steps(synthetic_dataset,
 
 
 
+@pytest.mark.slow
 def test_a_constant_rate_run_ends_with_a_linear_anneal_when_resumed_with_the_decay_schedule(
         synthetic_dataset, tmp_path):
     """A constant-rate run resumed with ``--scheduler.type=constant_then_linear_decay`` and a new end
     keeps its rate until the anneal starts and reaches zero at the last step, as a cosine run ends,
     and the checkpoint records the schedule it was trained to."""
-    out = tmp_path / "run"
-    run_cli(["lerobot-train", *COMMON, "--policy.scheduler_name=constant",
-             f"--dataset.root={synthetic_dataset}", f"--output_dir={out}", "--steps=2", "--save_freq=2"],
-            cwd=tmp_path)
-    config_path = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    out, config_path = _two_constant_rate_steps(synthetic_dataset, tmp_path)
     run_cli(["lerobot-train", f"--config_path={config_path}", "--resume=true", "--steps=6",
              "--scheduler.type=constant_then_linear_decay", "--scheduler.num_decay_steps=2"], cwd=tmp_path)
     ckpts = out / "checkpoints"
@@ -212,6 +213,7 @@ def test_a_constant_rate_run_ends_with_a_linear_anneal_when_resumed_with_the_dec
 
 
 
+@pytest.mark.slow
 def test_a_fresh_run_with_scheduler_decay_steps_anneals_its_last_steps(synthetic_dataset, tmp_path):
     """``--policy.scheduler_decay_steps`` on a new run: the policy's preset is the plugin's schedule,
     the saved train config names it (so a resume parses it back), and the rate ends at zero."""
