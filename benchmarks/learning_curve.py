@@ -371,6 +371,18 @@ def curve(name: str, args: argparse.Namespace, out: Path, raw: bool = False) -> 
     return points
 
 
+def branch_source(plan: dict) -> tuple[dict, int | None]:
+    """The policy config a branched run started from, and its step; empty where the run is not a
+    branch or its source is gone (a label then names only what the run ended with)."""
+    if not plan.get("branched_from"):
+        return {}, None
+    ckpt = REPO / plan["branched_from"]  # an absolute path stays itself
+    config = train_config(ckpt)
+    if not config.exists():
+        return {}, int(ckpt.name)
+    return json.loads(config.read_text())["policy"], int(ckpt.name)
+
+
 def run_settings(run_dir: Path, plan: dict, variant: str) -> str:
     """What the run's training config sets that a reader of the curve needs: lr, draws, EMA, threads."""
     cfg = json.loads(last_train_config(run_dir).read_text())
@@ -392,8 +404,13 @@ def run_settings(run_dir: Path, plan: dict, variant: str) -> str:
         if ran != (shipped.get("n_layers"), shipped.get("dim_model")):
             parts.append(f"denoiser {ran[0]} x {ran[1]}")
         defaults = RollingDiffusionConfig.__dataclass_fields__
-        parts += [f"{key} {pol[key]}" for key in RDP_RECIPE_FIELDS
-                  if key in pol and pol[key] != shipped.get(key, defaults[key].default)]
+        source, branch_step = branch_source(plan)
+        for key in (k for k in RDP_RECIPE_FIELDS if k in pol):
+            before = source.get(key, pol[key])
+            if before != pol[key]:  # a branch that changed the setting: both values, and from when
+                parts.append(f"{key} {before} to {pol[key]} from step {branch_step}")
+            elif pol[key] != shipped.get(key, defaults[key].default):
+                parts.append(f"{key} {pol[key]}")
     if pol.get("num_noise_draws", 1) != 1:
         parts.append(f"{pol['num_noise_draws']} noise draws")
     if "use_ema" in pol:

@@ -231,6 +231,30 @@ def test_learning_curve_label_names_what_a_run_changed_in_the_recipe(tmp_path):
     assert "training seed 2000" in run_settings(tmp_path, {"train_threads": 1}, "keypoints")
 
 
+def test_learning_curve_label_names_a_setting_a_branch_changed(tmp_path):
+    """A branch that sets a recipe field back to the shipped value is still told apart from the
+    shipped run: its label names the source's value, the new one and the step of the switch."""
+    from learning_curve import rdp_config, run_settings  # benchmarks/, on sys.path
+
+    from lerobot_rdp import RollingDiffusionConfig
+
+    shipped = json.loads(rdp_config("keypoints").read_text())
+    gamma = shipped["policy"].get("min_snr_gamma", RollingDiffusionConfig().min_snr_gamma)
+    source = tmp_path / "source" / "checkpoints" / "000040"
+    ended = {**shipped, "policy": {**shipped["policy"], "min_snr_gamma": gamma}}  # as a run saves it
+    saved = {source: {**shipped, "policy": {**shipped["policy"], "min_snr_gamma": gamma * 4}},
+             tmp_path / "run" / "checkpoints" / "last": ended}
+    for ckpt, cfg in saved.items():
+        (ckpt / "pretrained_model").mkdir(parents=True)
+        (ckpt / "pretrained_model" / "train_config.json").write_text(json.dumps(cfg))
+    plan = {"train_threads": 1, "branched_from": str(source)}
+    label = run_settings(tmp_path / "run", plan, "keypoints")
+    assert f"min_snr_gamma {gamma * 4} to {gamma} from step 40" in label
+    assert "ema_power" not in label  # unchanged by the branch, and the shipped value
+    gone = {**plan, "branched_from": str(tmp_path / "missing" / "checkpoints" / "000040")}
+    assert "min_snr_gamma" not in run_settings(tmp_path / "run", gone, "keypoints")
+
+
 @pytest.mark.slow
 def test_training_pace_is_read_from_lerobot_train_log(tmp_path):
     """The pace that sizes the demo's and the learning curve's runs comes from a real lerobot-train log."""
