@@ -378,9 +378,7 @@ def branch_source(plan: dict) -> tuple[dict, int | None]:
         return {}, None
     ckpt = REPO / plan["branched_from"]  # an absolute path stays itself
     config = train_config(ckpt)
-    if not config.exists():
-        return {}, int(ckpt.name)
-    return json.loads(config.read_text())["policy"], int(ckpt.name)
+    return json.loads(config.read_text())["policy"] if config.exists() else {}, int(ckpt.name)
 
 
 def run_settings(run_dir: Path, plan: dict, variant: str) -> str:

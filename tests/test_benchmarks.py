@@ -102,7 +102,7 @@ def test_learning_curve_branches_a_new_run_from_another_runs_checkpoint(tmp_path
     copies save into the new run, and the run it came from is left as it was."""
     import argparse
 
-    from learning_curve import branch, checkpoint_minutes  # benchmarks/, on sys.path
+    from learning_curve import branch, checkpoint_minutes, train_config  # benchmarks/, on sys.path
 
     source = _finished_run(tmp_path / "a", "constant_with_warmup")
     before = sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "a").rglob("*"))
@@ -116,7 +116,7 @@ def test_learning_curve_branches_a_new_run_from_another_runs_checkpoint(tmp_path
     assert sorted(p.name for p in ckpts.iterdir()) == ["000010", "000020", "last"]
     assert (ckpts / "last").resolve() == (ckpts / "000020").resolve()
     for step in ("000010", "000020"):
-        saved = json.loads((ckpts / step / "pretrained_model" / "train_config.json").read_text())
+        saved = json.loads(train_config(ckpts / step).read_text())
         assert saved["output_dir"] == str(out / "rdp")
         assert (out / "eval" / "rdp" / step / "seed1000_ep50").is_dir()
     assert checkpoint_minutes(out, "rdp") == {10: 5.0, 20: 10.0}
@@ -212,13 +212,13 @@ def test_learning_curve_keeps_an_included_curve_whose_label_this_run_uses():
 
 def test_learning_curve_label_names_what_a_run_changed_in_the_recipe(tmp_path):
     """A run trained with an ``--rdp-arg`` that changes the shipped recipe is told apart by its label."""
-    from learning_curve import rdp_config, run_settings  # benchmarks/, on sys.path
+    from learning_curve import last_train_config, rdp_config, run_settings  # benchmarks/, on sys.path
 
     shipped = json.loads(rdp_config("keypoints").read_text())
     other = "none" if shipped["policy"].get("loss_weighting") == "min_snr" else "min_snr"
     cfg = {**shipped, "policy": {**shipped["policy"], "loss_weighting": other, "noise_shift": 1.0,
                                  "dropout": 0.3}}
-    saved = tmp_path / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    saved = last_train_config(tmp_path)
     saved.parent.mkdir(parents=True)
     saved.write_text(json.dumps(cfg))
     label = run_settings(tmp_path, {"train_threads": 1}, "keypoints")
@@ -234,7 +234,7 @@ def test_learning_curve_label_names_what_a_run_changed_in_the_recipe(tmp_path):
 def test_learning_curve_label_names_a_setting_a_branch_changed(tmp_path):
     """A branch that sets a recipe field back to the shipped value is still told apart from the
     shipped run: its label names the source's value, the new one and the step of the switch."""
-    from learning_curve import rdp_config, run_settings  # benchmarks/, on sys.path
+    from learning_curve import rdp_config, run_settings, train_config  # benchmarks/, on sys.path
 
     from lerobot_rdp import RollingDiffusionConfig
 
@@ -245,8 +245,8 @@ def test_learning_curve_label_names_a_setting_a_branch_changed(tmp_path):
     saved = {source: {**shipped, "policy": {**shipped["policy"], "min_snr_gamma": gamma * 4}},
              tmp_path / "run" / "checkpoints" / "last": ended}
     for ckpt, cfg in saved.items():
-        (ckpt / "pretrained_model").mkdir(parents=True)
-        (ckpt / "pretrained_model" / "train_config.json").write_text(json.dumps(cfg))
+        train_config(ckpt).parent.mkdir(parents=True)
+        train_config(ckpt).write_text(json.dumps(cfg))
     plan = {"train_threads": 1, "branched_from": str(source)}
     label = run_settings(tmp_path / "run", plan, "keypoints")
     assert f"min_snr_gamma {gamma * 4} to {gamma} from step 40" in label

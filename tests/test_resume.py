@@ -192,7 +192,6 @@ def test_a_finished_constant_rate_run_trains_on_to_more_steps(synthetic_dataset,
     assert _max_diff(_weights(ckpts / "000002"), _weights(ckpts / "000004")) > 1e-3
 
 
-
 @pytest.mark.slow
 def test_a_constant_rate_run_ends_with_a_linear_anneal_when_resumed_with_the_decay_schedule(
         synthetic_dataset, tmp_path):
@@ -210,7 +209,6 @@ def test_a_constant_rate_run_ends_with_a_linear_anneal_when_resumed_with_the_dec
     saved = json.loads((ckpts / "000006" / "pretrained_model" / "train_config.json").read_text())
     assert saved["scheduler"] == {"type": "constant_then_linear_decay", "num_warmup_steps": WARMUP,
                                   "num_decay_steps": 2}
-
 
 
 @pytest.mark.slow
