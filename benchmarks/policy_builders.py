@@ -42,9 +42,9 @@ def shipped_fields(setting: str) -> dict[str, int | str]:
 
 
 def make_rdp(features: dict[str, PolicyFeature], arch: dict[str, int | str],
-             device: str = "cpu") -> tuple[nn.Module, nn.Module]:
+             device: str = "cpu", horizon: int = HORIZON) -> tuple[nn.Module, nn.Module]:
     cfg = RollingDiffusionConfig(input_features=features, output_features=OUTPUT, device=device,
-                                 horizon=HORIZON, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
+                                 horizon=horizon, n_action_steps=N_ACTION_STEPS, n_obs_steps=N_OBS_STEPS,
                                  **ENCODER, **arch)
     policy = RollingDiffusionPolicy(cfg).to(device)
     policy.set_inference_steps(1)  # S = 1 (already the default); K_init stays at the config's 16

@@ -32,6 +32,23 @@ def test_latency_benchmark_counts_one_evaluation_per_action(tmp_path):
 
 
 @pytest.mark.slow
+def test_latency_benchmark_times_another_window_beside_the_shipped_one(tmp_path):
+    cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--settings", "keypoints",
+           "--policies", "RDP", "--calls", "8", "--warmup", "1", "--threads", "1", "--horizon", "24",
+           "--out-dir", str(tmp_path)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert not (tmp_path / "latency_keypoints_1thr.json").exists()  # the shipped window's file is kept
+    report = json.loads((tmp_path / "latency_keypoints_1thr_w24.json").read_text())
+    wide, shipped = report["policies"]
+    assert (wide["name"], shipped["name"]) == ("RDP", "RDP-W16")
+    assert wide["description"].startswith("W=24") and shipped["description"].startswith("W=16")
+    assert wide["denoiser_params"] > shipped["denoiser_params"]  # one learned position per window slot
+    assert wide["nfe"] == shipped["nfe"] == 1.0
+    assert (tmp_path / "latency_keypoints_1thr_w24.png").stat().st_size > 0
+
+
+@pytest.mark.slow
 def test_latency_benchmark_refuses_a_missing_device(tmp_path):
     cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--device", "cuda:7", "--out-dir",
            str(tmp_path)]
