@@ -76,14 +76,14 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     rdp, rdp_den = make_rdp(feats, shipped_fields(setting), dev, args.horizon)
     dims = matched_down_dims(feats, n_params(rdp_den))
     c = rdp.config
-    rdp_desc = (f"W={c.horizon}, S={c.num_inference_steps}, K_init={c.num_init_steps}, "
-                f"{c.n_layers}x{c.dim_model} {c.feedforward_activation} transformer"
-                + (f", inference_threads={c.inference_threads}" if c.inference_threads else ""))
+    arch = (f"S={c.num_inference_steps}, K_init={c.num_init_steps}, "
+            f"{c.n_layers}x{c.dim_model} {c.feedforward_activation} transformer"
+            + (f", inference_threads={c.inference_threads}" if c.inference_threads else ""))
     small_desc = f"down_dims ({','.join(map(str, dims))})"
     specs = [  # name, description, builder, warm-up calls, steady calls
-        ("RDP", rdp_desc, lambda: (rdp, rdp_den), args.warmup, steady),
-        ("RDP-W16", rdp_desc.replace(f"W={c.horizon}", f"W={HORIZON}"),
-         lambda: make_rdp(feats, shipped_fields(setting), dev), args.warmup, steady),
+        ("RDP", f"W={c.horizon}, {arch}", lambda: (rdp, rdp_den), args.warmup, steady),
+        ("RDP-W16", f"W={HORIZON}, {arch}", lambda: make_rdp(feats, shipped_fields(setting), dev),
+         args.warmup, steady),
         ("DP-DDIM10", "down_dims (512,1024,2048)", lambda: make_dp(feats, "DDIM", 10, device=dev),
          args.warmup,
          steady),
