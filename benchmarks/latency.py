@@ -3,7 +3,8 @@
 Run (from the repository root, in the project's venv)::
 
     python benchmarks/latency.py [--settings image keypoints] [--calls 400] [--threads 2] \
-        [--dp-ddpm-chunks 3] [--rate HZ] [--device cpu] [--horizon 16] [--out-dir benchmarks/results]
+        [--dp-ddpm-chunks 3] [--rate HZ] [--device cpu] [--horizon 16] [--dim-model D] \
+        [--out-dir benchmarks/results]
     # quick smoke test: --calls 24 --dp-ddpm-chunks 1 (--warmup N and --policies ... trim it further)
 
 Time it on a quiet machine: with --threads equal to the free cores, any other busy process makes
@@ -14,8 +15,9 @@ Settings: "image" (Push-T image: observation.image (3, 96, 96) + observation.sta
 Policies, all with the same observation encoder (ResNet18 from scratch, GroupNorm, 84x84 centre crop in
 eval, 32 spatial-softmax keypoints) and horizon 16 / n_action_steps 8 / n_obs_steps 2:
 RDP (S = 1 evaluation per action, K_init = 16, the denoiser and inference_threads of
-configs/pusht_<setting>.json; ``--horizon W`` gives it a window of W actions, and then RDP-W16, the
-shipped window, is timed beside it as a reference), DP DDIM-10 and DP DDPM-100 at Push-T size
+configs/pusht_<setting>.json; ``--horizon W`` gives it a window of W actions and ``--dim-model D`` a
+denoiser of width D with a feed-forward of 4D, and then RDP-shipped, the config as shipped, is timed
+beside it as a reference), DP DDIM-10 and DP DDPM-100 at Push-T size
 (down_dims (512, 1024, 2048)), and DP DDIM-10 with down_dims shrunk until its U-Net has about as many
 parameters as RDP's denoiser ("matched"). The encoder's
 convolutions run channels-last in every policy (RDP does so in eval mode; the benchmark converts DP's
@@ -35,8 +37,8 @@ they cost the same for every policy). By default the calls run back to back; ``-
 like a control loop (sleep until the next tick, as ``lerobot-rollout`` does at ``--fps``), which lets the
 CPU idle between calls and is slower on a VM. Writes OUT_DIR/latency_<setting>.json (raw per-call
 latencies included) and OUT_DIR/latency.png; a paced run adds ``_<HZ>hz`` to the names, ``--threads``
-other than 2 adds ``_<N>thr``, a window other than 16 adds ``_w<W>``, a device other than the CPU adds
-``_<type>`` (``_cuda``), and a plot of one setting is named after it.
+other than 2 adds ``_<N>thr``, a window other than 16 adds ``_w<W>``, ``--dim-model`` adds ``_d<D>``, a
+device other than the CPU adds ``_<type>`` (``_cuda``), and a plot of one setting is named after it.
 """
 
 from __future__ import annotations
@@ -66,6 +68,14 @@ from policy_builders import (
     shipped_fields,
 )
 
+from lerobot_rdp import RollingDiffusionConfig
+
+
+def describe_rdp(c: RollingDiffusionConfig) -> str:
+    return (f"W={c.horizon}, S={c.num_inference_steps}, K_init={c.num_init_steps}, "
+            f"{c.n_layers}x{c.dim_model} {c.feedforward_activation} transformer"
+            + (f", inference_threads={c.inference_threads}" if c.inference_threads else ""))
+
 
 def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], list[str], dict[str, float]]:
     feats = SETTINGS[setting]
@@ -73,17 +83,16 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     ddpm_steady = args.dp_ddpm_chunks * N_ACTION_STEPS
     torch.manual_seed(args.seed)
     dev = args.device
-    rdp, rdp_den = make_rdp(feats, shipped_fields(setting), dev, args.horizon)
+    shipped = shipped_fields(setting)
+    fields = shipped | ({"dim_model": args.dim_model, "dim_feedforward": 4 * args.dim_model}
+                        if args.dim_model else {})
+    rdp, rdp_den = make_rdp(feats, fields, dev, args.horizon)
     dims = matched_down_dims(feats, n_params(rdp_den))
     c = rdp.config
-    arch = (f"S={c.num_inference_steps}, K_init={c.num_init_steps}, "
-            f"{c.n_layers}x{c.dim_model} {c.feedforward_activation} transformer"
-            + (f", inference_threads={c.inference_threads}" if c.inference_threads else ""))
     small_desc = f"down_dims ({','.join(map(str, dims))})"
-    specs = [  # name, description, builder, warm-up calls, steady calls
-        ("RDP", f"W={c.horizon}, {arch}", lambda: (rdp, rdp_den), args.warmup, steady),
-        ("RDP-W16", f"W={HORIZON}, {arch}", lambda: make_rdp(feats, shipped_fields(setting), dev),
-         args.warmup, steady),
+    specs = [  # name, description (None: RDP's, from its config), builder, warm-up calls, steady calls
+        ("RDP", None, lambda: (rdp, rdp_den), args.warmup, steady),
+        ("RDP-shipped", None, lambda: make_rdp(feats, shipped, dev), args.warmup, steady),
         ("DP-DDIM10", "down_dims (512,1024,2048)", lambda: make_dp(feats, "DDIM", 10, device=dev),
          args.warmup,
          steady),
@@ -92,10 +101,12 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
         ("DP-DDIM10-small", small_desc, lambda: make_dp(feats, "DDIM", 10, dims, dev), args.warmup, steady),
     ]
     results = []
-    timed = {"RDP", *args.policies} | ({"RDP-W16"} if args.horizon != HORIZON else set())
+    timed = {"RDP", *args.policies} | ({"RDP-shipped"} if fields != shipped or args.horizon != HORIZON
+                                       else set())
     for name, desc, build, warm, n in [s for s in specs if s[0] in timed]:
         torch.manual_seed(args.seed)
         policy, den = build()
+        desc = desc or describe_rdp(policy.config)
         results.append(benchmark(name, desc, policy, den, feats, warm, n, args.period, dev))
         if name == "RDP":  # the work the machine-jitter reference is sized to: RDP's back-to-back cost
             size_ms = results[-1].stat("p50") if not args.period else float(np.median(
@@ -151,7 +162,9 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--device", default="cpu",
                    help="torch device for every policy, e.g. cuda (each call is timed to a synchronize)")
     p.add_argument("--horizon", type=int, default=HORIZON,
-                   help="RDP's window W (DP keeps its 16-action chunk); RDP-W16 is then timed beside it")
+                   help="RDP's window W (DP keeps its 16-action chunk); RDP-shipped is then timed beside it")
+    p.add_argument("--dim-model", type=int, default=None, metavar="D",
+                   help="RDP's denoiser width (feed-forward 4D); RDP-shipped is then timed beside it")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--no-plot", action="store_true", help=argparse.SUPPRESS)  # set for each setting's process
@@ -160,6 +173,8 @@ def parse_args() -> argparse.Namespace:
         p.error(f"--rate must be >= 0 Hz (0: back to back), got {args.rate}")
     if args.horizon < N_ACTION_STEPS:
         p.error(f"--horizon must be >= n_action_steps ({N_ACTION_STEPS}), got {args.horizon}")
+    if args.dim_model is not None and args.dim_model < 1:
+        p.error(f"--dim-model must be >= 1, got {args.dim_model}")
     args.period = 1.0 / args.rate if args.rate else 0.0  # seconds per tick; 0: back to back
     try:
         device = torch.device(args.device)
@@ -179,6 +194,7 @@ def setting_command(args: argparse.Namespace, setting: str) -> list[str]:
             "--warmup", str(args.warmup), "--policies", *args.policies,
             "--dp-ddpm-chunks", str(args.dp_ddpm_chunks), "--threads", str(args.threads),
             "--rate", str(args.rate), "--device", args.device, "--horizon", str(args.horizon),
+            *(["--dim-model", str(args.dim_model)] if args.dim_model else []),
             "--seed", str(args.seed),
             "--out-dir", str(args.out_dir), "--no-plot"]
 
@@ -186,11 +202,12 @@ def setting_command(args: argparse.Namespace, setting: str) -> list[str]:
 def main() -> None:
     args = parse_args()
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    # Paced, other-thread-count or other-window runs never overwrite the default (back to back, 2
-    # threads, W = 16) results.
+    # Paced, other-thread-count, other-window or other-width runs never overwrite the default (back to
+    # back, 2 threads, the shipped denoiser) results.
     suffix = ((f"_{args.rate:g}hz" if args.rate else "")
               + (f"_{args.threads}thr" if args.threads != 2 else "")
               + (f"_w{args.horizon}" if args.horizon != HORIZON else "")
+              + (f"_d{args.dim_model}" if args.dim_model else "")
               + (f"_{args.device_type}" if args.device_type != "cpu" else ""))
     all_results, all_ok = {}, True
     if len(args.settings) > 1:

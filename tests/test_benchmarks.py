@@ -41,11 +41,36 @@ def test_latency_benchmark_times_another_window_beside_the_shipped_one(tmp_path)
     assert not (tmp_path / "latency_keypoints_1thr.json").exists()  # the shipped window's file is kept
     report = json.loads((tmp_path / "latency_keypoints_1thr_w24.json").read_text())
     wide, shipped = report["policies"]
-    assert (wide["name"], shipped["name"]) == ("RDP", "RDP-W16")
+    assert (wide["name"], shipped["name"]) == ("RDP", "RDP-shipped")
     assert wide["description"].startswith("W=24") and shipped["description"].startswith("W=16")
     assert wide["denoiser_params"] > shipped["denoiser_params"]  # one learned position per window slot
     assert wide["nfe"] == shipped["nfe"] == 1.0
     assert (tmp_path / "latency_keypoints_1thr_w24.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_latency_benchmark_times_another_width_beside_the_shipped_one(tmp_path):
+    cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--settings", "keypoints",
+           "--policies", "RDP", "--calls", "8", "--warmup", "1", "--threads", "1", "--dim-model", "256",
+           "--out-dir", str(tmp_path)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert not (tmp_path / "latency_keypoints_1thr.json").exists()  # the shipped width's file is kept
+    report = json.loads((tmp_path / "latency_keypoints_1thr_d256.json").read_text())
+    wide, shipped = report["policies"]
+    assert (wide["name"], shipped["name"]) == ("RDP", "RDP-shipped")
+    assert "4x256 " in wide["description"] and "4x128 " in shipped["description"]
+    assert wide["denoiser_params"] > 3 * shipped["denoiser_params"]  # width 2x, feed-forward 2x
+    assert wide["nfe"] == shipped["nfe"] == 1.0
+
+
+@pytest.mark.slow
+def test_latency_benchmark_refuses_a_bad_width(tmp_path):
+    cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--dim-model", "0", "--out-dir",
+           str(tmp_path)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert run.returncode == 2 and "--dim-model must be >= 1" in run.stderr
+    assert not any(tmp_path.iterdir())
 
 
 @pytest.mark.slow
