@@ -175,6 +175,11 @@ def parse_args() -> argparse.Namespace:
         p.error(f"--horizon must be >= n_action_steps ({N_ACTION_STEPS}), got {args.horizon}")
     if args.dim_model is not None and args.dim_model < 1:
         p.error(f"--dim-model must be >= 1, got {args.dim_model}")
+    for setting in args.settings if args.dim_model else []:
+        heads = shipped_fields(setting).get("n_heads", RollingDiffusionConfig.n_heads)
+        if args.dim_model % heads:
+            p.error(f"--dim-model must be a multiple of the {setting} config's {heads} attention heads, "
+                    f"got {args.dim_model}")
     args.period = 1.0 / args.rate if args.rate else 0.0  # seconds per tick; 0: back to back
     try:
         device = torch.device(args.device)

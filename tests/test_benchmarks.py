@@ -66,11 +66,15 @@ def test_latency_benchmark_times_another_width_beside_the_shipped_one(tmp_path):
 
 @pytest.mark.slow
 def test_latency_benchmark_refuses_a_bad_width(tmp_path):
-    cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--dim-model", "0", "--out-dir",
-           str(tmp_path)]
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
-    assert run.returncode == 2 and "--dim-model must be >= 1" in run.stderr
-    assert not any(tmp_path.iterdir())
+    def run(width: str) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--settings", "keypoints",
+               "--dim-model", width, "--out-dir", str(tmp_path)]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+
+    zero, odd = run("0"), run("130")
+    assert zero.returncode == 2 and "--dim-model must be >= 1" in zero.stderr
+    assert odd.returncode == 2 and "multiple of the keypoints config's 4 attention heads" in odd.stderr
+    assert not any(tmp_path.iterdir())  # nothing written
 
 
 @pytest.mark.slow
