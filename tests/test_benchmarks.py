@@ -31,37 +31,34 @@ def test_latency_benchmark_counts_one_evaluation_per_action(tmp_path):
     assert "PASS: RDP steady NFE/action == 1" in run.stdout
 
 
-@pytest.mark.slow
-def test_latency_benchmark_times_another_window_beside_the_shipped_one(tmp_path):
+def time_beside_the_shipped_rdp(tmp_path: Path, flag: str, value: str, suffix: str) -> tuple[dict, dict]:
+    """Run the latency benchmark with one RDP option changed; return its RDP row and the shipped one."""
     cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--settings", "keypoints",
-           "--policies", "RDP", "--calls", "8", "--warmup", "1", "--threads", "1", "--horizon", "24",
+           "--policies", "RDP", "--calls", "8", "--warmup", "1", "--threads", "1", flag, value,
            "--out-dir", str(tmp_path)]
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
     assert run.returncode == 0, run.stderr[-2000:]
-    assert not (tmp_path / "latency_keypoints_1thr.json").exists()  # the shipped window's file is kept
-    report = json.loads((tmp_path / "latency_keypoints_1thr_w24.json").read_text())
-    wide, shipped = report["policies"]
-    assert (wide["name"], shipped["name"]) == ("RDP", "RDP-shipped")
+    assert not (tmp_path / "latency_keypoints_1thr.json").exists()  # the shipped config's file is kept
+    report = json.loads((tmp_path / f"latency_keypoints_1thr_{suffix}.json").read_text())
+    changed, shipped = report["policies"]
+    assert (changed["name"], shipped["name"]) == ("RDP", "RDP-shipped")
+    assert changed["nfe"] == shipped["nfe"] == 1.0
+    assert (tmp_path / f"latency_keypoints_1thr_{suffix}.png").stat().st_size > 0
+    return changed, shipped
+
+
+@pytest.mark.slow
+def test_latency_benchmark_times_another_window_beside_the_shipped_one(tmp_path):
+    wide, shipped = time_beside_the_shipped_rdp(tmp_path, "--horizon", "24", "w24")
     assert wide["description"].startswith("W=24") and shipped["description"].startswith("W=16")
     assert wide["denoiser_params"] > shipped["denoiser_params"]  # one learned position per window slot
-    assert wide["nfe"] == shipped["nfe"] == 1.0
-    assert (tmp_path / "latency_keypoints_1thr_w24.png").stat().st_size > 0
 
 
 @pytest.mark.slow
 def test_latency_benchmark_times_another_width_beside_the_shipped_one(tmp_path):
-    cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--settings", "keypoints",
-           "--policies", "RDP", "--calls", "8", "--warmup", "1", "--threads", "1", "--dim-model", "256",
-           "--out-dir", str(tmp_path)]
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
-    assert run.returncode == 0, run.stderr[-2000:]
-    assert not (tmp_path / "latency_keypoints_1thr.json").exists()  # the shipped width's file is kept
-    report = json.loads((tmp_path / "latency_keypoints_1thr_d256.json").read_text())
-    wide, shipped = report["policies"]
-    assert (wide["name"], shipped["name"]) == ("RDP", "RDP-shipped")
+    wide, shipped = time_beside_the_shipped_rdp(tmp_path, "--dim-model", "256", "d256")
     assert "4x256 " in wide["description"] and "4x128 " in shipped["description"]
     assert wide["denoiser_params"] > 3 * shipped["denoiser_params"]  # width 2x, feed-forward 2x
-    assert wide["nfe"] == shipped["nfe"] == 1.0
 
 
 @pytest.mark.slow
