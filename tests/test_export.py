@@ -53,7 +53,8 @@ def make_checkpoint(path: Path, features, **overrides) -> Path:
 def exported(request, tmp_path_factory):
     base = tmp_path_factory.mktemp(f"export_{request.param}")
     if request.param == "keypoints":
-        ckpt = make_checkpoint(base / "ckpt", keypoint_features(), num_inference_steps=2)
+        ckpt = make_checkpoint(base / "ckpt", keypoint_features(), num_inference_steps=2,
+                               global_cond=True)
     else:
         ckpt = make_checkpoint(base / "ckpt", image_features(), spatial_softmax_num_keypoints=8,
                                prediction_type="v_prediction")

@@ -282,6 +282,10 @@ def test_model_card_renders_without_network(monkeypatch):
                                   ).generate_model_card("lerobot/pusht", "rolling_diffusion", None, None)
     assert "| Learning rate (constant after 500 warm-up steps, then linear to zero over the last 300) |" \
         in card.text
+    assert "global_cond" not in card.text
+    card = RollingDiffusionPolicy(small_config(global_cond=True)).generate_model_card(
+        "lerobot/pusht", "rolling_diffusion", None, None)
+    assert "every action token also given all observation frames (`global_cond`) |" in card.text
 
 
 def test_card_of_another_task_states_its_own_facts_only():

@@ -159,6 +159,22 @@ def test_observation_noise_displaces_training_states_only():
     assert torch.equal(plain(batch), clean)
 
 
+@pytest.mark.parametrize("global_cond", [False, True])
+def test_global_cond_gives_every_action_token_all_frames(global_cond):
+    """With the transformer layers taken out, tokens do not mix: an action token can see the observation
+    only through the global path, and then all its frames."""
+    torch.manual_seed(0)
+    denoiser = RollingDiffusionPolicy(small_config(global_cond=global_cond)).model.denoiser
+    denoiser.encoder = nn.Identity()
+    sample, tau = torch.randn(2, 8, 2), torch.rand(2, 8)
+    cond = torch.randn(2, 2, 18)
+    for frame in (0, 1):
+        other = cond.clone()
+        other[:, frame] += 1.0
+        changed = not torch.equal(denoiser(sample, tau, cond), denoiser(sample, tau, other))
+        assert changed == global_cond, frame
+
+
 def test_padding_and_clean_tokens_are_masked():
     """With a denoiser that predicts 0 and sample prediction, the loss is the mean of ``a^2`` over
     the tokens that are neither padding nor already clean."""

@@ -61,6 +61,10 @@ class RollingDiffusionConfig(PreTrainedConfig):
             retraining. The default stays ``"gelu"``, so checkpoints saved before the field load as
             they were trained.
         diffusion_step_embed_dim: width of each token's diffusion-time embedding.
+        global_cond: also add a projection of all ``n_obs_steps`` observation frames, concatenated
+            (Diffusion Policy's global conditioning vector), to every action token's input, so each
+            token sees the observation directly and not only through attention to the prefix tokens.
+            A change of architecture: off by default, so older checkpoints load as they were trained.
         noise_schedule: ``"cosine"`` or ``"squaredcos_cap_v2"`` (Diffusion Policy's DDPM schedule over
             ``num_train_timesteps`` steps, mapped onto [0, 1]).
         num_train_timesteps: the discretisation of ``"squaredcos_cap_v2"``.
@@ -168,6 +172,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     feedforward_activation: str = "gelu"
     dropout: float = 0.0
     diffusion_step_embed_dim: int = 128
+    global_cond: bool = False
 
     # Rolling diffusion.
     noise_schedule: str = "cosine"

@@ -32,11 +32,14 @@ class RollingTransformerDenoiser(nn.Module):
         activation: str = "gelu",
         time_embed_dim: int = 128,
         time_scale: float = 1000.0,
+        global_cond: bool = False,
     ) -> None:
         super().__init__()
         self.time_scale = time_scale
         self.action_in = nn.Linear(action_dim, dim_model)
         self.cond_in = nn.Linear(cond_dim, dim_model)
+        # Every action token also gets all frames at once, as Diffusion Policy's FiLM does.
+        self.global_cond_in = nn.Linear(n_obs_steps * cond_dim, dim_model) if global_cond else None
         self.time_embed = nn.Sequential(
             DiffusionSinusoidalPosEmb(time_embed_dim),
             nn.Linear(time_embed_dim, dim_model * 2),
@@ -62,6 +65,8 @@ class RollingTransformerDenoiser(nn.Module):
         if time_emb is None:
             time_emb = self.embed_time(tau)
         tokens = self.action_in(sample) + time_emb
+        if self.global_cond_in is not None:
+            tokens = tokens + self.global_cond_in(cond.flatten(1)).unsqueeze(1)
         x = torch.cat([self.cond_in(cond), tokens], dim=1) + self.pos_embed
         x = self.encoder(x) if self.training or torch.is_grad_enabled() else self.inference_layers(x)
         return self.head(self.norm_out(x[:, self.n_obs_steps :]))

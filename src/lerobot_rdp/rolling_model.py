@@ -39,6 +39,7 @@ class RollingDiffusionModel(nn.Module):
             dropout=config.dropout,
             activation=config.feedforward_activation,
             time_embed_dim=config.diffusion_step_embed_dim,
+            global_cond=config.global_cond,
         )
         self.scheduler = RollingDiffusionScheduler(
             window_size=config.horizon,
