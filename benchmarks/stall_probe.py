@@ -2,6 +2,7 @@
 
     python benchmarks/stall_probe.py --policy-path outputs/.../pretrained_model
     python benchmarks/stall_probe.py --policy-path … --episodes 50 --seeds 1000 2000 --still-steps 10
+    python benchmarks/stall_probe.py --policy-path … --arms "as trained" "re-plan every step"
 
 A far miss in Push-T is an episode whose T never gets near its place; in some, the agent looks as if it
 has stopped beside the T. Two things feed the next action: the observation history and the rolling
@@ -13,6 +14,11 @@ probe tells the two apart. It plays the same episodes (the same env seeds and no
   ``--still-steps`` control steps (before the episode ends), the window is dropped
   (``drop_queued_actions``) and the next call re-runs the init phase from fresh noise on the same
   observations.
+
+- ``re-plan every step`` (asked for by ``--arms``, as it costs ``num_init_steps`` evaluations a step):
+  the window is dropped before every call, so each action comes from a fresh init phase on the current
+  observations and no plan is carried from one step to the next: a chunk-free diffusion policy with
+  the same denoiser. If it scores well above ``as trained``, what the window carries costs score.
 
 If the re-plan gets the agent going and the far misses fall, the stall lives in the window; if the
 agent stops again at once, the observations themselves map to "stay". Per arm the table gives the
@@ -49,7 +55,7 @@ from tqdm import tqdm  # noqa: E402
 from lerobot_rdp.pusht.geometry import GOAL_POSE, PushTGeometry  # noqa: E402
 from lerobot_rdp.pusht.lerobot_runs import MISS_LEGEND, is_far_miss, is_near_miss  # noqa: E402
 
-ARMS = ("as trained", "re-plan when still")
+ARMS = ("as trained", "re-plan when still", "re-plan every step")
 
 
 def is_still(actions: list[np.ndarray], still_steps: int, still_px: float) -> bool:
@@ -60,8 +66,11 @@ def is_still(actions: list[np.ndarray], still_steps: int, still_px: float) -> bo
     return bool(np.linalg.norm(recent - recent.mean(0), axis=-1).max() <= still_px)
 
 
-def play(loaded: LoadedPolicy, env, seed: int, replan: bool, still_steps: int, still_px: float) -> dict:
-    """One episode; the env seed and torch's seed are the episode's, so both arms start alike."""
+def play(loaded: LoadedPolicy, env, seed: int, arm: str, still_steps: int, still_px: float) -> dict:
+    """One episode of ``arm`` (one of ``ARMS``); the env seed and torch's seed are the episode's, so
+    every arm starts alike."""
+    if arm not in ARMS:
+        raise ValueError(f"arm must be one of {ARMS}, got {arm!r}")
     torch.manual_seed(seed)
     obs, _ = env.reset(seed=seed)
     loaded.policy.reset()
@@ -71,6 +80,9 @@ def play(loaded: LoadedPolicy, env, seed: int, replan: bool, still_steps: int, s
     best_coverage, best_pose = -1.0, None
     while True:
         t0 = time.perf_counter()
+        if arm == "re-plan every step" and actions:  # a fresh init phase each call: no carried plan
+            loaded.policy.drop_queued_actions()
+            replans += 1
         action = policy_step(loaded, obs)
         call_ms.append(1e3 * (time.perf_counter() - t0))
         actions.append(action)
@@ -86,7 +98,7 @@ def play(loaded: LoadedPolicy, env, seed: int, replan: bool, still_steps: int, s
         if since_replan >= still_steps and is_still(actions, still_steps, still_px):
             if first_rest is None:
                 first_rest = len(actions) - still_steps
-            if replan:
+            if arm == "re-plan when still":
                 loaded.policy.drop_queued_actions()
                 replans, since_replan = replans + 1, 0
     return {"seed": seed, "max_reward": max_reward, "success": success, "first_rest": first_rest,
@@ -213,8 +225,9 @@ def main() -> None:
                         help="episode i of seed s plays env seed s + i")
     parser.add_argument("--still-steps", type=int, default=10)
     parser.add_argument("--still-px", type=float, default=1.0)
-    parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS),
-                        help="'as trained' alone halves the time when only the misses are wanted")
+    parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS[:2]),
+                        help="'as trained' alone halves the time when only the misses are wanted; "
+                             "'re-plan every step' runs only when named")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/stall_probe"),
                         help="writes <out>.json and <out>.png")
     args = parser.parse_args()
@@ -229,7 +242,7 @@ def main() -> None:
     seeds = [s + i for s in args.seeds for i in range(args.episodes)]
     results = {}
     for arm in args.arms:
-        results[arm] = [play(loaded, env, seed, arm != "as trained", args.still_steps, args.still_px)
+        results[arm] = [play(loaded, env, seed, arm, args.still_steps, args.still_px)
                         for seed in tqdm(seeds, desc=arm)]
     env.close()
 
@@ -240,9 +253,10 @@ def main() -> None:
         print(f"{'arm':<20}" + "".join(f"{c:>{len(c) + 2}}" for c in cols))
         for arm, row in summary.items():
             print(f"{arm:<20}" + "".join(f"{row[c]:>{len(c) + 2}.3f}" for c in cols))
-    if len(summary) == 2:
-        base, replan = summary["as trained"], summary["re-plan when still"]
-        print(f"re-plan / as trained: far misses {replan['pc_far_miss']:.1f} / {base['pc_far_miss']:.1f} %, "
+    for arm in (a for a in summary if "as trained" in summary and a != "as trained"):
+        base, replan = summary["as trained"], summary[arm]
+        print(f"{arm} / as trained: success {replan['pc_success']:.1f} / {base['pc_success']:.1f} %, far "
+              f"misses {replan['pc_far_miss']:.1f} / {base['pc_far_miss']:.1f} %, "
               f"p99 {replan['p99_ms'] / base['p99_ms']:.2f}x")
     print(f"at rest: the last {args.still_steps} actions within {args.still_px} px; speeds: the agent's "
           f"mean px per control step in those episodes; {MISS_LEGEND}; pose errors: medians at each "

@@ -368,13 +368,15 @@ def test_frontier_records_how_long_each_checkpoint_trained(tmp_path):
 def test_stall_probe_replans_a_policy_at_rest_and_counts_its_cost(tmp_path):
     """A policy whose weights are all zero emits one action forever: the probe sees it at rest after
     ``still_steps`` steps, and its re-plan arm drops the window every ``still_steps`` steps after that,
-    each re-plan costing an init phase; the unchanged arm never re-plans."""
+    each re-plan costing an init phase; the unchanged arm never re-plans, and the every-step arm runs an
+    init phase at every call."""
     import numpy as np
     from conftest import keypoint_features, small_config
     from lerobot.policies.factory import make_pre_post_processors
     from rollout import LoadedPolicy, make_pusht_env
     from stall_probe import is_still, play, plot, summarise  # benchmarks/, on sys.path
     from test_export import stats_for
+    from test_policy import count_evals
 
     from lerobot_rdp import RollingDiffusionPolicy
     from lerobot_rdp.pusht.geometry import PushTGeometry
@@ -393,9 +395,16 @@ def test_stall_probe_replans_a_policy_at_rest_and_counts_its_cost(tmp_path):
     post.save_pretrained(tmp_path)
     loaded = LoadedPolicy.from_checkpoint(tmp_path)
     env = make_pusht_env(loaded.policy)
-    kept = play(loaded, env, seed=0, replan=False, still_steps=10, still_px=1.0)
-    replanned = play(loaded, env, seed=0, replan=True, still_steps=10, still_px=1.0)
+    kept = play(loaded, env, seed=0, arm="as trained", still_steps=10, still_px=1.0)
+    replanned = play(loaded, env, seed=0, arm="re-plan when still", still_steps=10, still_px=1.0)
+    calls = count_evals(loaded.policy)
+    fresh = play(loaded, env, seed=0, arm="re-plan every step", still_steps=10, still_px=1.0)
+    with pytest.raises(ValueError, match="arm must be one of"):
+        play(loaded, env, seed=0, arm="re-plan sometimes", still_steps=10, still_px=1.0)
     env.close()
+    # every call after the first drops the window, so every call runs the init phase
+    assert fresh["replans"] == len(fresh["call_ms"]) - 1 == 299
+    assert calls[0] == 300 * loaded.policy.config.num_init_steps
     assert kept["first_rest"] == replanned["first_rest"] == 0 and kept["replans"] == 0
     assert len(replanned["call_ms"]) == 300 and replanned["replans"] == 29  # at steps 10, 20, ..., 290
     row = summarise([replanned])
