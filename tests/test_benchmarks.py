@@ -31,10 +31,10 @@ def test_latency_benchmark_counts_one_evaluation_per_action(tmp_path):
     assert "PASS: RDP steady NFE/action == 1" in run.stdout
 
 
-def time_beside_the_shipped_rdp(tmp_path: Path, flag: str, value: str, suffix: str) -> tuple[dict, dict]:
+def time_beside_the_shipped_rdp(tmp_path: Path, option: list[str], suffix: str) -> tuple[dict, dict]:
     """Run the latency benchmark with one RDP option changed; return its RDP row and the shipped one."""
     cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--settings", "keypoints",
-           "--policies", "RDP", "--calls", "8", "--warmup", "1", "--threads", "1", flag, value,
+           "--policies", "RDP", "--calls", "8", "--warmup", "1", "--threads", "1", *option,
            "--out-dir", str(tmp_path)]
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
     assert run.returncode == 0, run.stderr[-2000:]
@@ -49,16 +49,24 @@ def time_beside_the_shipped_rdp(tmp_path: Path, flag: str, value: str, suffix: s
 
 @pytest.mark.slow
 def test_latency_benchmark_times_another_window_beside_the_shipped_one(tmp_path):
-    wide, shipped = time_beside_the_shipped_rdp(tmp_path, "--horizon", "24", "w24")
+    wide, shipped = time_beside_the_shipped_rdp(tmp_path, ["--horizon", "24"], "w24")
     assert wide["description"].startswith("W=24") and shipped["description"].startswith("W=16")
     assert wide["denoiser_params"] > shipped["denoiser_params"]  # one learned position per window slot
 
 
 @pytest.mark.slow
 def test_latency_benchmark_times_another_width_beside_the_shipped_one(tmp_path):
-    wide, shipped = time_beside_the_shipped_rdp(tmp_path, "--dim-model", "256", "d256")
+    wide, shipped = time_beside_the_shipped_rdp(tmp_path, ["--dim-model", "256"], "d256")
     assert "4x256 " in wide["description"] and "4x128 " in shipped["description"]
     assert wide["denoiser_params"] > 3 * shipped["denoiser_params"]  # width 2x, feed-forward 2x
+
+
+@pytest.mark.slow
+def test_latency_benchmark_times_global_cond_beside_the_shipped_rdp(tmp_path):
+    changed, shipped = time_beside_the_shipped_rdp(tmp_path, ["--global-cond"], "gc")
+    assert "global cond" in changed["description"] and "global cond" not in shipped["description"]
+    # one projection of the two 18-feature frames onto the 128-wide tokens
+    assert changed["denoiser_params"] - shipped["denoiser_params"] == 2 * 18 * 128 + 128
 
 
 @pytest.mark.slow
