@@ -2,7 +2,8 @@
 
 LeRobot's `DiffusionConditionalUnet1d` conditions on one scalar timestep per sample through global
 FiLM, so it cannot express a window whose tokens sit at different noise levels. Here each action token
-gets its own time embedding, and the observation frames enter as prefix tokens of the same sequence.
+gets its own time embedding, and the observation frames enter as prefix tokens of the same sequence
+(with ``global_cond``, also added, projected, to every action token's input).
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ class RollingTransformerDenoiser(nn.Module):
         self.time_scale = time_scale
         self.action_in = nn.Linear(action_dim, dim_model)
         self.cond_in = nn.Linear(cond_dim, dim_model)
-        # Every action token also gets all frames at once, as Diffusion Policy's FiLM does.
+        # Every action token also gets all frames at once: Diffusion Policy's global conditioning
+        # vector, as a shift of the token's input (its FiLM also scales).
         self.global_cond_in = nn.Linear(n_obs_steps * cond_dim, dim_model) if global_cond else None
         self.time_embed = nn.Sequential(
             DiffusionSinusoidalPosEmb(time_embed_dim),
