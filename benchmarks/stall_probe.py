@@ -56,6 +56,8 @@ from lerobot_rdp.pusht.geometry import GOAL_POSE, PushTGeometry  # noqa: E402
 from lerobot_rdp.pusht.lerobot_runs import MISS_LEGEND, is_far_miss, is_near_miss  # noqa: E402
 
 ARMS = ("as trained", "re-plan when still", "re-plan every step")
+AS_TRAINED, REPLAN_WHEN_STILL, REPLAN_EVERY_STEP = ARMS
+LINE_STYLES = dict(zip(ARMS, ("-", "--", ":"), strict=True))  # one per arm, so no two plot alike
 
 
 def is_still(actions: list[np.ndarray], still_steps: int, still_px: float) -> bool:
@@ -80,7 +82,7 @@ def play(loaded: LoadedPolicy, env, seed: int, arm: str, still_steps: int, still
     best_coverage, best_pose = -1.0, None
     while True:
         t0 = time.perf_counter()
-        if arm == "re-plan every step" and actions:  # a fresh init phase each call: no carried plan
+        if arm == REPLAN_EVERY_STEP and actions:  # a fresh init phase each call: no carried plan
             loaded.policy.drop_queued_actions()
             replans += 1
         action = policy_step(loaded, obs)
@@ -98,7 +100,7 @@ def play(loaded: LoadedPolicy, env, seed: int, arm: str, still_steps: int, still
         if since_replan >= still_steps and is_still(actions, still_steps, still_px):
             if first_rest is None:
                 first_rest = len(actions) - still_steps
-            if arm == "re-plan when still":
+            if arm == REPLAN_WHEN_STILL:
                 loaded.policy.drop_queued_actions()
                 replans, since_replan = replans + 1, 0
     return {"seed": seed, "max_reward": max_reward, "success": success, "first_rest": first_rest,
@@ -186,7 +188,7 @@ def plot(results: dict[str, list[dict]], summary: dict[str, dict], path: Path) -
     for arm, episodes in results.items():
         far = [e for e in episodes if is_far_miss(e["max_reward"])]
         other = [e for e in episodes if not is_far_miss(e["max_reward"])]
-        style = "-" if arm == "as trained" else "--"
+        style = LINE_STYLES[arm]
         ax.plot(median_speed(far), style, color="C3", label=f"{arm}: far misses ({len(far)})")
         ax.plot(median_speed(other), style, color="C0", label=f"{arm}: the others ({len(other)})")
     ax.set(xlabel="control step", ylabel="median agent speed (px per step)",
@@ -253,8 +255,10 @@ def main() -> None:
         print(f"{'arm':<20}" + "".join(f"{c:>{len(c) + 2}}" for c in cols))
         for arm, row in summary.items():
             print(f"{arm:<20}" + "".join(f"{row[c]:>{len(c) + 2}.3f}" for c in cols))
-    for arm in (a for a in summary if "as trained" in summary and a != "as trained"):
-        base, replan = summary["as trained"], summary[arm]
+    base = summary.get(AS_TRAINED)
+    for arm, replan in summary.items():
+        if base is None or arm == AS_TRAINED:  # each re-plan arm against the policy as trained
+            continue
         print(f"{arm} / as trained: success {replan['pc_success']:.1f} / {base['pc_success']:.1f} %, far "
               f"misses {replan['pc_far_miss']:.1f} / {base['pc_far_miss']:.1f} %, "
               f"p99 {replan['p99_ms'] / base['p99_ms']:.2f}x")

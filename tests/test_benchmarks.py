@@ -425,7 +425,7 @@ def test_stall_probe_replans_a_policy_at_rest_and_counts_its_cost(tmp_path):
     # The pose kept at the best coverage is the env's own: gym-pusht's coverage of it is the best one.
     assert PushTGeometry().coverage(np.array(kept["best_block_pose"])) == pytest.approx(kept["best_coverage"])
     assert kept["max_reward"] == pytest.approx(PushTGeometry.reward_and_success(kept["best_coverage"])[0])
-    arms = {"as trained": [kept], "re-plan when still": [replanned]}
+    arms = {"as trained": [kept], "re-plan when still": [replanned], "re-plan every step": [fresh]}
     plot(arms, {arm: summarise(eps) for arm, eps in arms.items()}, tmp_path / "probe.png")
     assert (tmp_path / "probe.png").stat().st_size > 0
 
