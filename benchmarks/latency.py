@@ -3,8 +3,8 @@
 Run (from the repository root, in the project's venv)::
 
     python benchmarks/latency.py [--settings image keypoints] [--calls 400] [--threads 2] \
-        [--dp-ddpm-chunks 3] [--rate HZ] [--device cpu] [--horizon 16] [--dim-model D] [--global-cond] \
-        [--out-dir benchmarks/results]
+        [--dp-ddpm-chunks 3] [--rate HZ] [--device cpu] [--horizon 16] [--dim-model D] \
+        [--global-cond] [--adaln-zero] [--out-dir benchmarks/results]
     # quick smoke test: --calls 24 --dp-ddpm-chunks 1 (--warmup N and --policies ... trim it further)
 
 Time it on a quiet machine: with --threads equal to the free cores, any other busy process makes
@@ -16,8 +16,9 @@ Policies, all with the same observation encoder (ResNet18 from scratch, GroupNor
 eval, 32 spatial-softmax keypoints) and horizon 16 / n_action_steps 8 / n_obs_steps 2:
 RDP (S = 1 evaluation per action, K_init = 16, the denoiser and inference_threads of
 configs/pusht_<setting>.json; ``--horizon W`` gives it a window of W actions, ``--dim-model D`` a
-denoiser of width D with a feed-forward of 4D and ``--global-cond`` the observation frames added to every
-action token (``global_cond``), and then RDP-shipped, the config as shipped, is timed
+denoiser of width D with a feed-forward of 4D, ``--global-cond`` the observation frames added to every
+action token (``global_cond``) and ``--adaln-zero`` every layer modulated by the time and the frames
+(``adaln_zero``), and then RDP-shipped, the config as shipped, is timed
 beside it as a reference), DP DDIM-10 and DP DDPM-100 at Push-T size
 (down_dims (512, 1024, 2048)), and DP DDIM-10 with down_dims shrunk until its U-Net has about as many
 parameters as RDP's denoiser ("matched"). The encoder's
@@ -39,8 +40,8 @@ like a control loop (sleep until the next tick, as ``lerobot-rollout`` does at `
 CPU idle between calls and is slower on a VM. Writes OUT_DIR/latency_<setting>.json (raw per-call
 latencies included) and OUT_DIR/latency.png; a paced run adds ``_<HZ>hz`` to the names, ``--threads``
 other than 2 adds ``_<N>thr``, a window other than 16 adds ``_w<W>``, ``--dim-model`` adds ``_d<D>``,
-``--global-cond`` adds ``_gc``, a device other than the CPU adds ``_<type>`` (``_cuda``), and a plot of
-one setting is named after it.
+``--global-cond`` adds ``_gc``, ``--adaln-zero`` adds ``_adaln``, a device other than the CPU adds
+``_<type>`` (``_cuda``), and a plot of one setting is named after it.
 """
 
 from __future__ import annotations
@@ -72,12 +73,25 @@ from policy_builders import (
 
 from lerobot_rdp import RollingDiffusionConfig
 
+# RDP's on/off architecture options: config field -> (flag, file suffix, words in the description, what
+# it does)
+SWITCHES = {
+    "global_cond": ("--global-cond", "_gc", "global cond", "every action token given all observation frames"),
+    "adaln_zero": ("--adaln-zero", "_adaln", "adaLN-Zero",
+                   "every layer modulated by the time and all observation frames"),
+}
+
 
 def describe_rdp(c: RollingDiffusionConfig) -> str:
     return (f"W={c.horizon}, S={c.num_inference_steps}, K_init={c.num_init_steps}, "
             f"{c.n_layers}x{c.dim_model} {c.feedforward_activation} transformer"
-            + (", global cond" if c.global_cond else "")
+            + "".join(f", {words}" for field, (_, _, words, _) in SWITCHES.items() if getattr(c, field))
             + (f", inference_threads={c.inference_threads}" if c.inference_threads else ""))
+
+
+def switched_on(args: argparse.Namespace) -> list[str]:
+    """The ``SWITCHES`` this run turns on."""
+    return [field for field in SWITCHES if getattr(args, field)]
 
 
 def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], list[str], dict[str, float]]:
@@ -88,7 +102,7 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     dev = args.device
     shipped = shipped_fields(setting)
     fields = shipped | ({"dim_model": args.dim_model, "dim_feedforward": 4 * args.dim_model}
-                        if args.dim_model else {}) | ({"global_cond": True} if args.global_cond else {})
+                        if args.dim_model else {}) | {field: True for field in switched_on(args)}
     rdp, rdp_den = make_rdp(feats, fields, dev, args.horizon)
     dims = matched_down_dims(feats, n_params(rdp_den))
     c = rdp.config
@@ -168,9 +182,9 @@ def parse_args() -> argparse.Namespace:
                    help="RDP's window W (DP keeps its 16-action chunk); RDP-shipped is then timed beside it")
     p.add_argument("--dim-model", type=int, default=None, metavar="D",
                    help="RDP's denoiser width (feed-forward 4D); RDP-shipped is then timed beside it")
-    p.add_argument("--global-cond", action="store_true",
-                   help="RDP with global_cond (every action token given all observation frames); "
-                        "RDP-shipped is then timed beside it")
+    for field, (flag, _, _, does) in SWITCHES.items():
+        p.add_argument(flag, dest=field, action="store_true",
+                       help=f"RDP with {field} ({does}); RDP-shipped is then timed beside it")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--no-plot", action="store_true", help=argparse.SUPPRESS)  # set for each setting's process
@@ -206,7 +220,7 @@ def setting_command(args: argparse.Namespace, setting: str) -> list[str]:
             "--dp-ddpm-chunks", str(args.dp_ddpm_chunks), "--threads", str(args.threads),
             "--rate", str(args.rate), "--device", args.device, "--horizon", str(args.horizon),
             *(["--dim-model", str(args.dim_model)] if args.dim_model else []),
-            *(["--global-cond"] if args.global_cond else []),
+            *(SWITCHES[field][0] for field in switched_on(args)),
             "--seed", str(args.seed),
             "--out-dir", str(args.out_dir), "--no-plot"]
 
@@ -220,7 +234,7 @@ def main() -> None:
               + (f"_{args.threads}thr" if args.threads != 2 else "")
               + (f"_w{args.horizon}" if args.horizon != HORIZON else "")
               + (f"_d{args.dim_model}" if args.dim_model else "")
-              + ("_gc" if args.global_cond else "")
+              + "".join(SWITCHES[field][1] for field in switched_on(args))
               + (f"_{args.device_type}" if args.device_type != "cpu" else ""))
     all_results, all_ok = {}, True
     if len(args.settings) > 1:

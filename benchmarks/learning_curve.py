@@ -83,7 +83,7 @@ POLICIES = {
 RDP_RECIPE_FIELDS = ("loss_weighting", "min_snr_gamma", "noise_shift", "training_times", "p_init",
                      "prediction_type", "noise_schedule", "horizon", "n_obs_steps", "dropout",
                      "optimizer_name", "optimizer_weight_decay", "observation_noise_std", "ema_power",
-                     "scheduler_decay_steps", "global_cond")
+                     "scheduler_decay_steps", "global_cond", "adaln_zero")
 DEFAULT_SEED = 1000  # every curve trains on this seed unless --seed says otherwise
 CHECKPOINT_LINE = re.compile(r"Checkpoint policy after step (\d+)")
 

@@ -70,6 +70,16 @@ def test_latency_benchmark_times_global_cond_beside_the_shipped_rdp(tmp_path):
 
 
 @pytest.mark.slow
+def test_latency_benchmark_times_adaln_zero_beside_the_shipped_rdp(tmp_path):
+    changed, shipped = time_beside_the_shipped_rdp(tmp_path, ["--adaln-zero"], "adaln")
+    assert "adaLN-Zero" in changed["description"] and "adaLN-Zero" not in shipped["description"]
+    # per layer: a 6-way modulation of the 128-wide tokens, less the two norms' affine weights;
+    # and one projection of the two 18-feature frames
+    per_layer = 128 * 6 * 128 + 6 * 128 - 2 * 2 * 128
+    assert changed["denoiser_params"] - shipped["denoiser_params"] == 4 * per_layer + 2 * 18 * 128 + 128
+
+
+@pytest.mark.slow
 def test_latency_benchmark_refuses_a_bad_width(tmp_path):
     def run(width: str) -> subprocess.CompletedProcess:
         cmd = [sys.executable, str(REPO / "benchmarks" / "latency.py"), "--settings", "keypoints",

@@ -217,6 +217,17 @@ def test_export_refuses_an_unknown_attention(tmp_path):
 
 
 @pytest.mark.slow
+def test_export_refuses_an_adaln_zero_policy(tmp_path):
+    """Its layers are not the encoder layers the step graph is built from: refused by name, with
+    nothing written."""
+    ckpt = make_checkpoint(tmp_path / "ckpt", keypoint_features(), adaln_zero=True)
+    proc = subprocess.run([str(BIN / "lerobot-rdp-export"), f"--policy.path={ckpt}",
+                           f"--output_dir={tmp_path / 'x'}"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "adaln_zero=true" in proc.stderr
+    assert {p.name for p in tmp_path.iterdir()} == {"ckpt"}
+
+
+@pytest.mark.slow
 def test_export_of_a_resizing_image_policy(tmp_path):
     """``resize_shape`` (torchvision's antialiased resize) exports as two constant matrix products; the
     self-check holds it to the same tolerance."""

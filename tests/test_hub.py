@@ -286,6 +286,10 @@ def test_model_card_renders_without_network(monkeypatch):
     card = RollingDiffusionPolicy(small_config(global_cond=True)).generate_model_card(
         "lerobot/pusht", "rolling_diffusion", None, None)
     assert "every action token also given all observation frames (`global_cond`) |" in card.text
+    assert "adaln_zero" not in card.text
+    card = RollingDiffusionPolicy(small_config(adaln_zero=True)).generate_model_card(
+        "lerobot/pusht", "rolling_diffusion", None, None)
+    assert "every layer scaled, shifted and gated by the time and all frames (`adaln_zero`) |" in card.text
 
 
 def test_card_of_another_task_states_its_own_facts_only():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import itertools
 
 import pytest
@@ -119,9 +120,10 @@ def test_save_load_round_trip_is_bit_exact(tmp_path):
     assert torch.equal(*acts)
 
 
-def test_loss_falls_when_overfitting_one_batch():
+@pytest.mark.parametrize("adaln_zero", [False, True])
+def test_loss_falls_when_overfitting_one_batch(adaln_zero):
     torch.manual_seed(0)
-    policy = RollingDiffusionPolicy(small_config()).train()
+    policy = RollingDiffusionPolicy(small_config(adaln_zero=adaln_zero)).train()
     batch = training_batch(16)
     opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
     losses = []
@@ -173,6 +175,45 @@ def test_global_cond_gives_every_action_token_all_frames(global_cond):
         other[:, frame] += 1.0
         changed = not torch.equal(denoiser(sample, tau, cond), denoiser(sample, tau, other))
         assert changed == global_cond, frame
+
+
+class FirstInput(nn.Module):
+    def forward(self, x, *_):
+        return x
+
+
+def test_adaln_zero_starts_as_the_identity_and_runs_the_same_at_inference(tmp_path):
+    """Zero modulation makes every layer the identity at initialisation; once trained off zero, the
+    layers modulate, and the inference path (eval, no grad, inference weight layout) computes what
+    training computes, and a saved checkpoint acts the same."""
+    torch.manual_seed(0)
+    policy = RollingDiffusionPolicy(small_config(adaln_zero=True))
+    denoiser = policy.model.denoiser
+    sample, tau, cond = torch.randn(2, 8, 2), torch.rand(2, 8), torch.randn(2, 2, 18)
+    out = denoiser(sample, tau, cond)
+    identity = copy.deepcopy(denoiser)
+    identity.encoder = FirstInput()
+    torch.testing.assert_close(out, identity(sample, tau, cond))
+
+    opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-2)
+    for _ in range(5):
+        policy.train()
+        policy.forward(training_batch(8))[0].backward()
+        opt.step()
+        opt.zero_grad()
+    assert all(layer.modulation[1].weight.abs().max() > 0 for layer in denoiser.encoder.layers)
+    trained = denoiser.train()(sample, tau, cond)
+    assert not torch.allclose(trained, identity(sample, tau, cond))
+    with torch.no_grad():
+        torch.testing.assert_close(denoiser.eval()(sample, tau, cond), trained)
+
+    policy.eval().save_pretrained(tmp_path)
+    loaded = RollingDiffusionPolicy.from_pretrained(tmp_path).eval()
+    acts = []
+    for p in (policy, loaded):
+        torch.manual_seed(1)
+        acts.append(torch.stack([p.select_action(keypoint_obs(2, seed=i)) for i in range(6)]))
+    assert torch.equal(*acts)
 
 
 def test_padding_and_clean_tokens_are_masked():

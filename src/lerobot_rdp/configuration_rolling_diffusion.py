@@ -65,6 +65,11 @@ class RollingDiffusionConfig(PreTrainedConfig):
             (Diffusion Policy's global conditioning vector), to every action token's input, so each
             token sees the observation directly and not only through attention to the prefix tokens.
             A change of architecture: off by default, so older checkpoints load as they were trained.
+        adaln_zero: condition every layer, not only the input: each token's time embedding plus a
+            projection of all observation frames scales and shifts the layer's norms and gates its
+            residual branches, from zero at initialisation (DiT's adaLN-Zero, the transformer form of
+            Diffusion Policy's FiLM). Off by default. Such a checkpoint runs in PyTorch; the ONNX
+            export refuses it.
         noise_schedule: ``"cosine"`` or ``"squaredcos_cap_v2"`` (Diffusion Policy's DDPM schedule over
             ``num_train_timesteps`` steps, mapped onto [0, 1]).
         num_train_timesteps: the discretisation of ``"squaredcos_cap_v2"``.
@@ -173,6 +178,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
     dropout: float = 0.0
     diffusion_step_embed_dim: int = 128
     global_cond: bool = False
+    adaln_zero: bool = False
 
     # Rolling diffusion.
     noise_schedule: str = "cosine"

@@ -3,12 +3,15 @@
 LeRobot's `DiffusionConditionalUnet1d` conditions on one scalar timestep per sample through global
 FiLM, so it cannot express a window whose tokens sit at different noise levels. Here each action token
 gets its own time embedding, and the observation frames enter as prefix tokens of the same sequence
-(with ``global_cond``, also added, projected, to every action token's input).
+(with ``global_cond``, also added, projected, to every action token's input). With
+``adaln_zero``, the time and the observation also scale and shift every layer's norms and gate its
+residual branches (DiT's adaLN-Zero, the transformer form of Diffusion Policy's FiLM).
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F  # noqa: N812
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from torch import Tensor, nn
 
@@ -34,6 +37,7 @@ class RollingTransformerDenoiser(nn.Module):
         time_embed_dim: int = 128,
         time_scale: float = 1000.0,
         global_cond: bool = False,
+        adaln_zero: bool = False,
     ) -> None:
         super().__init__()
         self.time_scale = time_scale
@@ -49,11 +53,17 @@ class RollingTransformerDenoiser(nn.Module):
             nn.Linear(dim_model * 2, dim_model),
         )
         self.pos_embed = nn.Parameter(torch.randn(1, n_obs_steps + horizon, dim_model) * 0.02)
-        layer = nn.TransformerEncoderLayer(
-            dim_model, n_heads, dim_feedforward, dropout, activation=activation, batch_first=True,
-            norm_first=True,
-        )
-        self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+        # adaLN-Zero's conditioning: all frames, projected, for every token, plus an action token's time.
+        self.adaln_cond_in = nn.Linear(n_obs_steps * cond_dim, dim_model) if adaln_zero else None
+        if adaln_zero:
+            self.encoder = AdaLNZeroEncoder(dim_model, n_heads, dim_feedforward, dropout, activation,
+                                            n_layers)
+        else:
+            layer = nn.TransformerEncoderLayer(
+                dim_model, n_heads, dim_feedforward, dropout, activation=activation, batch_first=True,
+                norm_first=True,
+            )
+            self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
         self.norm_out = nn.LayerNorm(dim_model)
         self.head = nn.Linear(dim_model, action_dim)
         self.n_obs_steps = n_obs_steps
@@ -70,7 +80,14 @@ class RollingTransformerDenoiser(nn.Module):
         if self.global_cond_in is not None:
             tokens = tokens + self.global_cond_in(cond.flatten(1)).unsqueeze(1)
         x = torch.cat([self.cond_in(cond), tokens], dim=1) + self.pos_embed
-        x = self.encoder(x) if self.training or torch.is_grad_enabled() else self.inference_layers(x)
+        if self.adaln_cond_in is not None:
+            frames = self.adaln_cond_in(cond.flatten(1)).unsqueeze(1)  # (B, 1, D)
+            c = torch.cat([frames.expand(-1, self.n_obs_steps, -1), frames + time_emb], dim=1)
+            x = self.encoder(x, c)
+        elif self.training or torch.is_grad_enabled():
+            x = self.encoder(x)
+        else:
+            x = self.inference_layers(x)
         return self.head(self.norm_out(x[:, self.n_obs_steps :]))
 
     def train(self, mode: bool = True) -> RollingTransformerDenoiser:
@@ -89,3 +106,44 @@ class RollingTransformerDenoiser(nn.Module):
         return [w for layer in self.encoder.layers
                 for w in (layer.self_attn.in_proj_weight, layer.self_attn.out_proj.weight,
                           layer.linear1.weight, layer.linear2.weight)]
+
+
+class AdaLNZeroLayer(nn.Module):
+    """A pre-norm transformer layer whose norms each token's conditioning vector scales and shifts, and
+    whose residual branches it gates. The modulation starts at zero, so the layer starts as the identity
+    (Peebles and Xie's adaLN-Zero). Its attention and feed-forward modules are named as in
+    ``nn.TransformerEncoderLayer``, so ``layer_linear_weights`` finds them."""
+
+    def __init__(self, dim: int, heads: int, dim_feedforward: int, dropout: float, activation: str) -> None:
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.linear1, self.linear2 = nn.Linear(dim, dim_feedforward), nn.Linear(dim_feedforward, dim)
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.dropout = nn.Dropout(dropout)
+        self.activation = {"gelu": F.gelu, "relu": F.relu}[activation]
+        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
+        nn.init.zeros_(self.modulation[1].weight)
+        nn.init.zeros_(self.modulation[1].bias)
+
+    def forward(self, x: Tensor, c: Tensor) -> Tensor:
+        shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(c).chunk(6, dim=-1)
+        h = self.norm1(x) * (1 + scale1) + shift1
+        x = x + gate1 * self.dropout(self.self_attn(h, h, h, need_weights=False)[0])
+        h = self.norm2(x) * (1 + scale2) + shift2
+        return x + gate2 * self.dropout(self.linear2(self.dropout(self.activation(self.linear1(h)))))
+
+
+class AdaLNZeroEncoder(nn.Module):
+    """``n_layers`` ``AdaLNZeroLayer``s sharing one conditioning ``(B, T, D)``."""
+
+    def __init__(self, dim: int, heads: int, dim_feedforward: int, dropout: float, activation: str,
+                 n_layers: int) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(AdaLNZeroLayer(dim, heads, dim_feedforward, dropout, activation)
+                                    for _ in range(n_layers))
+
+    def forward(self, x: Tensor, c: Tensor) -> Tensor:
+        for layer in self.layers:
+            x = layer(x, c)
+        return x

@@ -245,6 +245,10 @@ def export(cfg: ExportConfig) -> Path:
     if out.exists() and not cfg.overwrite:
         raise FileExistsError(f"{out} exists; pass --overwrite=true to replace it.")
     policy = RollingDiffusionPolicy.from_pretrained(cfg.policy.path).to("cpu").eval()
+    if policy.config.adaln_zero:
+        raise NotImplementedError(f"{cfg.policy.path} was trained with adaln_zero=true, which the ONNX "
+                                  "export does not support yet: run it in PyTorch (lerobot-eval, "
+                                  "select_action).")
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(cfg.policy.path))
     c = policy.config
     keys = list(c.input_features)

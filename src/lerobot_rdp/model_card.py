@@ -138,7 +138,7 @@ avg_max_reward and **{{ "%.1f" | format(evaluation.pc_success) }} %** success ov
 | Noise schedule | `{{ rdp.noise_schedule }}`{% if rdp.noise_shift != 1.0 %}, SNR shifted by {{ rdp.noise_shift }}{% endif %} |
 | Observation steps | {{ rdp.n_obs_steps }} |
 | Actions per `predict_action_chunk` | {{ rdp.n_action_steps }} |
-| Denoiser | transformer, dim {{ rdp.dim_model }}, {{ rdp.n_layers }} layers, {{ rdp.n_heads }} heads, {{ rdp.feedforward_activation }}{% if rdp.global_cond %}, every action token also given all observation frames (`global_cond`){% endif %} |
+| Denoiser | transformer, dim {{ rdp.dim_model }}, {{ rdp.n_layers }} layers, {{ rdp.n_heads }} heads, {{ rdp.feedforward_activation }}{% if rdp.global_cond %}, every action token also given all observation frames (`global_cond`){% endif %}{% if rdp.adaln_zero %}, every layer scaled, shifted and gated by the time and all frames (`adaln_zero`){% endif %} |
 | Weights | {% if rdp.use_ema %}exponential moving average of the training weights (power {{ rdp.ema_power }}, max decay {{ rdp.ema_max_decay }}){% else %}the training weights (no EMA){% endif %} |
 | (time, noise) draws per window in training | {{ rdp.num_noise_draws }} |
 | Learning rate ({{ rdp.scheduler_name }} after {{ rdp.scheduler_warmup_steps }} warm-up steps{% if rdp.scheduler_decay_steps %}, then linear to zero over the last {{ rdp.scheduler_decay_steps }}{% endif %}) | {{ rdp.optimizer_lr }} |
@@ -202,7 +202,8 @@ def rdp_context(cfg: RollingDiffusionConfig) -> dict[str, Any]:
              "noise_schedule", "noise_shift", "n_obs_steps", "n_action_steps", "dim_model", "n_layers", "n_heads",
              "feedforward_activation", "vision_backbone", "use_group_norm", "use_ema", "ema_power",
              "ema_max_decay", "num_noise_draws", "optimizer_lr", "scheduler_name", "scheduler_warmup_steps",
-             "scheduler_decay_steps", "training_threads", "global_cond")
+             "scheduler_decay_steps", "training_threads", "global_cond",
+             "adaln_zero")
     ctx = {name: getattr(cfg, name) for name in names}
     ctx["image"] = bool(cfg.image_features)
     ctx["env_state"] = cfg.env_state_feature is not None

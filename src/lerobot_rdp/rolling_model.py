@@ -40,6 +40,7 @@ class RollingDiffusionModel(nn.Module):
             activation=config.feedforward_activation,
             time_embed_dim=config.diffusion_step_embed_dim,
             global_cond=config.global_cond,
+            adaln_zero=config.adaln_zero,
         )
         self.scheduler = RollingDiffusionScheduler(
             window_size=config.horizon,
