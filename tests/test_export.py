@@ -57,7 +57,7 @@ def exported(request, tmp_path_factory):
                                global_cond=True)
     else:
         ckpt = make_checkpoint(base / "ckpt", image_features(), spatial_softmax_num_keypoints=8,
-                               prediction_type="v_prediction")
+                               prediction_type="v_prediction", adaln_zero=True)
     out = base / "exported"
     run_cli(["lerobot-rdp-export", f"--policy.path={ckpt}", f"--output_dir={out}"], cwd=base)
     return ckpt, out
@@ -157,6 +157,22 @@ def test_export_refuses_an_existing_folder(exported, tmp_path):
 
 
 @pytest.mark.parametrize("fused", [False, True])
+def test_static_shape_encoder_matches_adaln_zero_layers(fused):
+    """The same for ``adaln_zero``'s layers, their modulation moved off its zero start."""
+    from lerobot_rdp.denoiser import AdaLNZeroEncoder
+    from lerobot_rdp.export import StaticShapeEncoder
+
+    torch.manual_seed(0)
+    encoder = AdaLNZeroEncoder(32, 4, 64, 0.0, "gelu", 3).eval()
+    for layer in encoder.layers:
+        torch.nn.init.normal_(layer.modulation[1].weight, std=0.1)
+    x, c = torch.randn(5, 7, 32), torch.randn(5, 7, 32)
+    with torch.no_grad():
+        assert not torch.allclose(encoder(x, c), x, atol=1e-2)
+        assert torch.allclose(StaticShapeEncoder(encoder, 7, fused=fused)(x, c), encoder(x, c), atol=1e-5)
+
+
+@pytest.mark.parametrize("fused", [False, True])
 @pytest.mark.parametrize("activation", ["relu", "gelu"])
 def test_static_shape_encoder_matches_the_transformer_encoder(activation, fused):
     """The exported encoder is the denoiser's own, written with constant reshapes (and, fused, with the
@@ -214,17 +230,6 @@ def test_export_refuses_an_unknown_attention(tmp_path):
                            "--attention=flash"], capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "--attention must be one of" in proc.stderr
     assert not (tmp_path / "x").exists()
-
-
-@pytest.mark.slow
-def test_export_refuses_an_adaln_zero_policy(tmp_path):
-    """Its layers are not the encoder layers the step graph is built from: refused by name, with
-    nothing written."""
-    ckpt = make_checkpoint(tmp_path / "ckpt", keypoint_features(), adaln_zero=True)
-    proc = subprocess.run([str(BIN / "lerobot-rdp-export"), f"--policy.path={ckpt}",
-                           f"--output_dir={tmp_path / 'x'}"], capture_output=True, text=True, timeout=300)
-    assert proc.returncode != 0 and "adaln_zero=true" in proc.stderr
-    assert {p.name for p in tmp_path.iterdir()} == {"ckpt"}
 
 
 @pytest.mark.slow

@@ -68,8 +68,8 @@ class RollingDiffusionConfig(PreTrainedConfig):
         adaln_zero: condition every layer, not only the input: each token's time embedding plus a
             projection of all observation frames scales and shifts the layer's norms and gates its
             residual branches, from zero at initialisation (DiT's adaLN-Zero, the transformer form of
-            Diffusion Policy's FiLM). Off by default. Such a checkpoint runs in PyTorch; the ONNX
-            export refuses it.
+            Diffusion Policy's FiLM). A change of architecture: off by default, so older checkpoints
+            load as they were trained.
         noise_schedule: ``"cosine"`` or ``"squaredcos_cap_v2"`` (Diffusion Policy's DDPM schedule over
             ``num_train_timesteps`` steps, mapped onto [0, 1]).
         num_train_timesteps: the discretisation of ``"squaredcos_cap_v2"``.

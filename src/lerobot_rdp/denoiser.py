@@ -82,7 +82,8 @@ class RollingTransformerDenoiser(nn.Module):
         x = torch.cat([self.cond_in(cond), tokens], dim=1) + self.pos_embed
         if self.adaln_cond_in is not None:
             frames = self.adaln_cond_in(cond.flatten(1)).unsqueeze(1)  # (B, 1, D)
-            c = torch.cat([frames.expand(-1, self.n_obs_steps, -1), frames + time_emb], dim=1)
+            # repeat, not expand: a constant Tile in the exported graph, where expand traces its shape
+            c = torch.cat([frames.repeat(1, self.n_obs_steps, 1), frames + time_emb], dim=1)
             x = self.encoder(x, c)
         elif self.training or torch.is_grad_enabled():
             x = self.encoder(x)

@@ -34,6 +34,7 @@ from torch import Tensor, nn
 
 from lerobot_rdp_runtime import FORMAT, FORMAT_VERSION
 
+from .denoiser import AdaLNZeroEncoder
 from .modeling_rolling_diffusion import RollingDiffusionPolicy
 from .rolling_scheduler import StepCoefficients
 
@@ -150,15 +151,18 @@ class FusedSelfAttention(torch.autograd.Function):
 
 
 class StaticShapeEncoder(nn.Module):
-    """``nn.TransformerEncoder`` (pre-norm layers) for a known sequence length, its reshapes written with
-    constant sizes. ``nn.MultiheadAttention`` traces each reshape through Shape/Gather/Concat nodes,
-    which made up most of the step graph and, at one call per action, much of its time; here the batch
-    is the only free size (-1), so it stays dynamic with a constant-shape Reshape per head split.
-    ``fused``: the attention as ``FusedSelfAttention``."""
+    """``nn.TransformerEncoder`` (pre-norm layers) or ``AdaLNZeroEncoder`` for a known sequence length,
+    its reshapes written with constant sizes. ``nn.MultiheadAttention`` traces each reshape through
+    Shape/Gather/Concat nodes, which made up most of the step graph and, at one call per action, much of
+    its time; here the batch is the only free size (-1), so it stays dynamic with a constant-shape
+    Reshape per head split. ``fused``: the attention as ``FusedSelfAttention``."""
 
-    def __init__(self, encoder: nn.TransformerEncoder, seq_len: int, fused: bool = False) -> None:
+    def __init__(self, encoder: nn.TransformerEncoder | AdaLNZeroEncoder, seq_len: int,
+                 fused: bool = False) -> None:
         super().__init__()
-        if encoder.norm is not None or not all(layer.norm_first for layer in encoder.layers):
+        self.adaln = isinstance(encoder, AdaLNZeroEncoder)
+        if not self.adaln and (encoder.norm is not None
+                               or not all(layer.norm_first for layer in encoder.layers)):
             raise NotImplementedError("the exporter supports the denoiser's pre-norm encoder without a final "
                                       "norm")
         self.layers, self.seq_len, self.fused = encoder.layers, seq_len, fused
@@ -172,12 +176,21 @@ class StaticShapeEncoder(nn.Module):
             return attn.out_proj(out.reshape(-1, dim))
         return attn.out_proj(self_attention(h, attn.in_proj_weight, attn.in_proj_bias, t, heads, dim))
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, c: Tensor | None = None) -> Tensor:
         dim = self.layers[0].self_attn.embed_dim
         x = x.reshape(-1, dim)  # tokens as rows: the projections become single GEMMs
+        if self.adaln:
+            c = c.reshape(-1, dim)
         for layer in self.layers:
-            x = x + self.attention(layer, layer.norm1(x))
-            x = x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
+            if self.adaln:  # AdaLNZeroLayer.forward, on rows
+                m = layer.modulation(c)  # sliced at constants: chunk traces its sizes through Shape
+                shift1, scale1, gate1, shift2, scale2, gate2 = (m[:, i * dim:(i + 1) * dim] for i in range(6))
+                x = x + gate1 * self.attention(layer, layer.norm1(x) * (1 + scale1) + shift1)
+                h = layer.norm2(x) * (1 + scale2) + shift2
+                x = x + gate2 * layer.linear2(layer.activation(layer.linear1(h)))
+            else:
+                x = x + self.attention(layer, layer.norm1(x))
+                x = x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
         return x.reshape(-1, self.seq_len, dim)
 
 
@@ -245,10 +258,6 @@ def export(cfg: ExportConfig) -> Path:
     if out.exists() and not cfg.overwrite:
         raise FileExistsError(f"{out} exists; pass --overwrite=true to replace it.")
     policy = RollingDiffusionPolicy.from_pretrained(cfg.policy.path).to("cpu").eval()
-    if policy.config.adaln_zero:
-        raise NotImplementedError(f"{cfg.policy.path} was trained with adaln_zero=true, which the ONNX "
-                                  "export does not support yet: run it in PyTorch (lerobot-eval, "
-                                  "select_action).")
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(cfg.policy.path))
     c = policy.config
     keys = list(c.input_features)
