@@ -10,6 +10,8 @@ residual branches (DiT's adaLN-Zero, the transformer form of Diffusion Policy's 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F  # noqa: N812
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
@@ -127,10 +129,14 @@ class AdaLNZeroLayer(nn.Module):
         nn.init.zeros_(self.modulation[1].weight)
         nn.init.zeros_(self.modulation[1].bias)
 
-    def forward(self, x: Tensor, c: Tensor) -> Tensor:
-        shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(c).chunk(6, dim=-1)
+    def forward(self, x: Tensor, c: Tensor, attend: Callable[[Tensor], Tensor] | None = None) -> Tensor:
+        """``attend``: the self-attention of the normed tokens, ``self_attn`` by default; the exporter
+        passes its constant-shape one and runs the layer on tokens as rows."""
+        m, dim = self.modulation(c), self.linear1.in_features  # a constant, not a traced size
+        # sliced at constants: chunk would trace its sizes through Shape nodes in the exported graph
+        shift1, scale1, gate1, shift2, scale2, gate2 = (m[..., i * dim:(i + 1) * dim] for i in range(6))
         h = self.norm1(x) * (1 + scale1) + shift1
-        x = x + gate1 * self.dropout(self.self_attn(h, h, h, need_weights=False)[0])
+        x = x + gate1 * self.dropout(attend(h) if attend else self.self_attn(h, h, h, need_weights=False)[0])
         h = self.norm2(x) * (1 + scale2) + shift2
         return x + gate2 * self.dropout(self.linear2(self.dropout(self.activation(self.linear1(h)))))
 

@@ -182,12 +182,8 @@ class StaticShapeEncoder(nn.Module):
         if self.adaln:
             c = c.reshape(-1, dim)
         for layer in self.layers:
-            if self.adaln:  # AdaLNZeroLayer.forward, on rows
-                m = layer.modulation(c)  # sliced at constants: chunk traces its sizes through Shape
-                shift1, scale1, gate1, shift2, scale2, gate2 = (m[:, i * dim:(i + 1) * dim] for i in range(6))
-                x = x + gate1 * self.attention(layer, layer.norm1(x) * (1 + scale1) + shift1)
-                h = layer.norm2(x) * (1 + scale2) + shift2
-                x = x + gate2 * layer.linear2(layer.activation(layer.linear1(h)))
+            if self.adaln:
+                x = layer(x, c, attend=lambda h, layer=layer: self.attention(layer, h))
             else:
                 x = x + self.attention(layer, layer.norm1(x))
                 x = x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
