@@ -54,6 +54,7 @@ import subprocess
 import sys
 from dataclasses import asdict
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -73,19 +74,28 @@ from policy_builders import (
 
 from lerobot_rdp import RollingDiffusionConfig
 
-# RDP's on/off architecture options: config field -> (flag, file suffix, words in the description, what
-# it does)
-SWITCHES = {
-    "global_cond": ("--global-cond", "_gc", "global cond", "every action token given all observation frames"),
-    "adaln_zero": ("--adaln-zero", "_adaln", "adaLN-Zero",
-                   "every layer modulated by the time and all observation frames"),
+
+class Switch(NamedTuple):
+    """One of RDP's on/off architecture options, as this benchmark exposes it."""
+
+    flag: str
+    suffix: str  # added to the result files' names
+    words: str  # added to RDP's description
+    does: str  # for --help
+
+
+SWITCHES = {  # keyed by config field
+    "global_cond": Switch("--global-cond", "_gc", "global cond",
+                          "every action token given all observation frames"),
+    "adaln_zero": Switch("--adaln-zero", "_adaln", "adaLN-Zero",
+                         "every layer modulated by the time and all observation frames"),
 }
 
 
 def describe_rdp(c: RollingDiffusionConfig) -> str:
     return (f"W={c.horizon}, S={c.num_inference_steps}, K_init={c.num_init_steps}, "
             f"{c.n_layers}x{c.dim_model} {c.feedforward_activation} transformer"
-            + "".join(f", {words}" for field, (_, _, words, _) in SWITCHES.items() if getattr(c, field))
+            + "".join(f", {s.words}" for field, s in SWITCHES.items() if getattr(c, field))
             + (f", inference_threads={c.inference_threads}" if c.inference_threads else ""))
 
 
@@ -182,9 +192,9 @@ def parse_args() -> argparse.Namespace:
                    help="RDP's window W (DP keeps its 16-action chunk); RDP-shipped is then timed beside it")
     p.add_argument("--dim-model", type=int, default=None, metavar="D",
                    help="RDP's denoiser width (feed-forward 4D); RDP-shipped is then timed beside it")
-    for field, (flag, _, _, does) in SWITCHES.items():
-        p.add_argument(flag, dest=field, action="store_true",
-                       help=f"RDP with {field} ({does}); RDP-shipped is then timed beside it")
+    for field, s in SWITCHES.items():
+        p.add_argument(s.flag, dest=field, action="store_true",
+                       help=f"RDP with {field} ({s.does}); RDP-shipped is then timed beside it")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--no-plot", action="store_true", help=argparse.SUPPRESS)  # set for each setting's process
@@ -220,7 +230,7 @@ def setting_command(args: argparse.Namespace, setting: str) -> list[str]:
             "--dp-ddpm-chunks", str(args.dp_ddpm_chunks), "--threads", str(args.threads),
             "--rate", str(args.rate), "--device", args.device, "--horizon", str(args.horizon),
             *(["--dim-model", str(args.dim_model)] if args.dim_model else []),
-            *(SWITCHES[field][0] for field in switched_on(args)),
+            *(SWITCHES[field].flag for field in switched_on(args)),
             "--seed", str(args.seed),
             "--out-dir", str(args.out_dir), "--no-plot"]
 
@@ -234,7 +244,7 @@ def main() -> None:
               + (f"_{args.threads}thr" if args.threads != 2 else "")
               + (f"_w{args.horizon}" if args.horizon != HORIZON else "")
               + (f"_d{args.dim_model}" if args.dim_model else "")
-              + "".join(SWITCHES[field][1] for field in switched_on(args))
+              + "".join(SWITCHES[field].suffix for field in switched_on(args))
               + (f"_{args.device_type}" if args.device_type != "cpu" else ""))
     all_results, all_ok = {}, True
     if len(args.settings) > 1:
