@@ -4,7 +4,7 @@ Run (from the repository root, in the project's venv)::
 
     python benchmarks/latency.py [--settings image keypoints] [--calls 400] [--threads 2] \
         [--dp-ddpm-chunks 3] [--rate HZ] [--device cpu] [--horizon 16] [--dim-model D] \
-        [--global-cond] [--adaln-zero] [--out-dir benchmarks/results]
+        [--[no-]global-cond] [--[no-]adaln-zero] [--out-dir benchmarks/results]
     # quick smoke test: --calls 24 --dp-ddpm-chunks 1 (--warmup N and --policies ... trim it further)
 
 Time it on a quiet machine: with --threads equal to the free cores, any other busy process makes
@@ -18,8 +18,8 @@ RDP (S = 1 evaluation per action, K_init = 16, the denoiser and inference_thread
 configs/pusht_<setting>.json; ``--horizon W`` gives it a window of W actions, ``--dim-model D`` a
 denoiser of width D with a feed-forward of 4D, ``--global-cond`` the observation frames added to every
 action token (``global_cond``) and ``--adaln-zero`` every layer modulated by the time and the frames
-(``adaln_zero``), and then RDP-shipped, the config as shipped, is timed
-beside it as a reference), DP DDIM-10 and DP DDPM-100 at Push-T size
+(``adaln_zero``), ``--no-...`` the option off; where that differs from the config, RDP-shipped, the config
+as shipped, is timed beside it as a reference), DP DDIM-10 and DP DDPM-100 at Push-T size
 (down_dims (512, 1024, 2048)), and DP DDIM-10 with down_dims shrunk until its U-Net has about as many
 parameters as RDP's denoiser ("matched"). The encoder's
 convolutions run channels-last in every policy (RDP does so in eval mode; the benchmark converts DP's
@@ -40,8 +40,8 @@ like a control loop (sleep until the next tick, as ``lerobot-rollout`` does at `
 CPU idle between calls and is slower on a VM. Writes OUT_DIR/latency_<setting>.json (raw per-call
 latencies included) and OUT_DIR/latency.png; a paced run adds ``_<HZ>hz`` to the names, ``--threads``
 other than 2 adds ``_<N>thr``, a window other than 16 adds ``_w<W>``, ``--dim-model`` adds ``_d<D>``,
-``--global-cond`` adds ``_gc``, ``--adaln-zero`` adds ``_adaln``, a device other than the CPU adds
-``_<type>`` (``_cuda``), and a plot of one setting is named after it.
+``--global-cond`` adds ``_gc``, ``--adaln-zero`` adds ``_adaln`` (``--no-...``: ``_nogc``, ``_noadaln``),
+a device other than the CPU adds ``_<type>`` (``_cuda``), and a plot of one setting is named after it.
 """
 
 from __future__ import annotations
@@ -99,9 +99,17 @@ def describe_rdp(c: RollingDiffusionConfig) -> str:
             + (f", inference_threads={c.inference_threads}" if c.inference_threads else ""))
 
 
-def switched_on(args: argparse.Namespace) -> list[str]:
-    """The ``SWITCHES`` this run turns on."""
-    return [field for field in SWITCHES if getattr(args, field)]
+def switched(args: argparse.Namespace) -> dict[str, bool]:
+    """The ``SWITCHES`` this run sets, on or off; the others keep the config's value."""
+    return {field: getattr(args, field) for field in SWITCHES if getattr(args, field) is not None}
+
+
+def switch_flag(field: str, on: bool) -> str:
+    return SWITCHES[field].flag if on else "--no-" + SWITCHES[field].flag[2:]
+
+
+def switch_suffix(field: str, on: bool) -> str:
+    return SWITCHES[field].suffix if on else "_no" + SWITCHES[field].suffix[1:]
 
 
 def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], list[str], dict[str, float]]:
@@ -110,9 +118,9 @@ def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], l
     ddpm_steady = args.dp_ddpm_chunks * N_ACTION_STEPS
     torch.manual_seed(args.seed)
     dev = args.device
-    shipped = shipped_fields(setting)
+    shipped = {field: getattr(RollingDiffusionConfig, field) for field in SWITCHES} | shipped_fields(setting)
     fields = shipped | ({"dim_model": args.dim_model, "dim_feedforward": 4 * args.dim_model}
-                        if args.dim_model else {}) | {field: True for field in switched_on(args)}
+                        if args.dim_model else {}) | switched(args)
     rdp, rdp_den = make_rdp(feats, fields, dev, args.horizon)
     dims = matched_down_dims(feats, n_params(rdp_den))
     c = rdp.config
@@ -193,8 +201,9 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--dim-model", type=int, default=None, metavar="D",
                    help="RDP's denoiser width (feed-forward 4D); RDP-shipped is then timed beside it")
     for field, s in SWITCHES.items():
-        p.add_argument(s.flag, dest=field, action="store_true",
-                       help=f"RDP with {field} ({s.does}); RDP-shipped is then timed beside it")
+        p.add_argument(s.flag, dest=field, action=argparse.BooleanOptionalAction, default=None,
+                       help=f"RDP with {field} on or off ({s.does}); where that differs from the "
+                            "config, RDP-shipped is timed beside it")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--no-plot", action="store_true", help=argparse.SUPPRESS)  # set for each setting's process
@@ -230,7 +239,7 @@ def setting_command(args: argparse.Namespace, setting: str) -> list[str]:
             "--dp-ddpm-chunks", str(args.dp_ddpm_chunks), "--threads", str(args.threads),
             "--rate", str(args.rate), "--device", args.device, "--horizon", str(args.horizon),
             *(["--dim-model", str(args.dim_model)] if args.dim_model else []),
-            *(SWITCHES[field].flag for field in switched_on(args)),
+            *(switch_flag(field, on) for field, on in switched(args).items()),
             "--seed", str(args.seed),
             "--out-dir", str(args.out_dir), "--no-plot"]
 
@@ -244,7 +253,7 @@ def main() -> None:
               + (f"_{args.threads}thr" if args.threads != 2 else "")
               + (f"_w{args.horizon}" if args.horizon != HORIZON else "")
               + (f"_d{args.dim_model}" if args.dim_model else "")
-              + "".join(SWITCHES[field].suffix for field in switched_on(args))
+              + "".join(switch_suffix(field, on) for field, on in switched(args).items())
               + (f"_{args.device_type}" if args.device_type != "cpu" else ""))
     all_results, all_ok = {}, True
     if len(args.settings) > 1:

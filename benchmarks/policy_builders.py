@@ -30,7 +30,7 @@ OUTPUT = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
 # RDP's denoiser and inference threads as shipped for each setting (configs/pusht_<setting>.json); the
 # rest is the default.
 SHIPPED_FIELDS = ("dim_model", "n_heads", "n_layers", "dim_feedforward", "feedforward_activation",
-                  "diffusion_step_embed_dim", "inference_threads")
+                  "diffusion_step_embed_dim", "inference_threads", "global_cond", "adaln_zero")
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 

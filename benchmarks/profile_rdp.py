@@ -7,14 +7,16 @@ between runs), with the same weights on both sides:
 
 1. Image encoder, channels-last (``channels_last_inference=true``, the default) against the default
    layout: p50 / p99 ms of ``obs_encoder`` at batch 1.
-2. Keypoints ``select_action`` as shipped (ReLU feed-forward layers, as configs/pusht_keypoints.json
-   sets; each transformer layer's fused op called directly, on weights stored ``(in, out)``-contiguous;
-   scheduler scales precomputed and folded in ``set_timesteps``), then with those changes undone one
-   at a time, each row on top of the one before: GELU instead of ReLU; the modules' own ``(out, in)``
-   weights; the scales computed from the times at each step; the ``nn.TransformerEncoder`` modules,
-   which check ~20 conditions in Python before calling that op.
+2. Keypoints ``select_action`` on standard transformer layers (``adaln_zero`` off: adaLN-Zero's
+   modulated layers run as plain modules, with none of these shortcuts), with the shipped path's
+   shortcuts (ReLU feed-forward layers, as configs/pusht_keypoints.json sets; each layer's fused op
+   called directly, on weights stored ``(in, out)``-contiguous; scheduler scales precomputed and folded
+   in ``set_timesteps``), then with those undone one at a time, each row on top of the one before: GELU
+   instead of ReLU; the modules' own ``(out, in)`` weights; the scales computed from the times at each
+   step; the ``nn.TransformerEncoder`` modules, which check ~20 conditions in Python before calling that
+   op.
 3. Keypoints ``select_action`` under the torch profiler: CPU time per call and the share spent inside
-   the transformer layers, for the shipped 4-layer denoiser and a 2-layer one.
+   the transformer layers, for the 4-layer denoiser of table 2 and a 2-layer one.
 
 Random weights, normalised random observations, ``inference_mode``, the settings of latency.py; the
 denoiser of the shipped config, each call on ``--threads`` threads (its ``inference_threads`` is not
@@ -70,20 +72,23 @@ def encoder_ab(calls: int) -> dict[str, np.ndarray]:
     return interleaved({name: cycling(p.model.obs_encoder, "image") for name, p in policies.items()}, calls)
 
 
+STANDARD_LAYERS = {"adaln_zero": False, "global_cond": False}  # the layers the shortcuts apply to
+
+
 def layers_ab(calls: int) -> dict[str, np.ndarray]:
-    """The shipped path against what it replaced, one change at a time, on the same weights (``make``
+    """The fast path against what it replaced, one change at a time, on the same weights (``make``
     seeds them, and the activation changes no parameter): GELU in the feed-forward layers instead of
     ReLU (a trained policy would need retraining), the weights' layout, the scheduler step fed the times
     instead of precomputed scales (through the ``step_with`` seam), and the ``nn.TransformerEncoder``
     modules instead of the fused op (``inference_layers``)."""
-    variants = {"shipped": (), "GELU feed-forward": ("gelu",),
+    variants = {"all shortcuts": (), "GELU feed-forward": ("gelu",),
                 "+ (out, in) weights": ("gelu", "layout"),
                 "+ scales computed per step": ("gelu", "layout", "scales"),
                 "+ nn.TransformerEncoder modules": ("gelu", "layout", "scales", "modules")}
     policies = {}
     for name, undo in variants.items():
         older = {"feedforward_activation": "gelu"} if "gelu" in undo else {}  # else the shipped config's
-        policy = policies[name] = make("keypoints", **older)
+        policy = policies[name] = make("keypoints", **STANDARD_LAYERS, **older)
         den, sched = policy.model.denoiser, policy.model.scheduler
         if "layout" in undo:
             for weight in den.layer_linear_weights():
@@ -98,7 +103,7 @@ def layers_ab(calls: int) -> dict[str, np.ndarray]:
 
 def layer_share(n_layers: int, calls: int) -> tuple[float, float]:
     """(CPU ms per select_action call, fraction inside the transformer layers), under the profiler."""
-    policy = make("keypoints", n_layers=n_layers)
+    policy = make("keypoints", **STANDARD_LAYERS, n_layers=n_layers)
     layers = policy.model.denoiser.inference_layers
 
     def recorded(x: Tensor) -> Tensor:
@@ -124,12 +129,16 @@ def main() -> None:
     p.add_argument("--calls", type=int, default=240)
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
+    if args.calls < 12:  # interleaved() splits each row's calls into 6 rounds
+        p.error(f"--calls must be >= 12 (two per round of 6), got {args.calls}")
+    if args.threads < 1:
+        p.error(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
     print(f"batch 1, {args.threads} threads, {args.calls} calls per row, interleaved")
 
     print_ab("1. image obs_encoder: convolution layout", encoder_ab(args.calls), "default layout")
     print_ab("2. keypoints select_action: transformer layers and scheduler step", layers_ab(args.calls),
-             "nn.TransformerEncoder")
+             "+ nn.TransformerEncoder modules")
     print(f"\n3. keypoints select_action under the torch profiler, {args.calls // 2} calls")
     print(f"{'denoiser':<12} {'CPU ms/call':>12} {'in layers':>10} {'ms/layer':>9} {'rest ms':>8}")
     for n_layers in (4, 2):

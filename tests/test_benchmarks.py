@@ -71,12 +71,17 @@ def test_latency_benchmark_times_global_cond_beside_the_shipped_rdp(tmp_path):
 
 @pytest.mark.slow
 def test_latency_benchmark_times_adaln_zero_beside_the_shipped_rdp(tmp_path):
-    changed, shipped = time_beside_the_shipped_rdp(tmp_path, ["--adaln-zero"], "adaln")
-    assert "adaLN-Zero" in changed["description"] and "adaLN-Zero" not in shipped["description"]
+    """The option set the other way from configs/pusht_keypoints.json, timed beside the config."""
+    shipped_on = json.loads((REPO / "configs" / "pusht_keypoints.json").read_text())["policy"].get(
+        "adaln_zero", False)
+    flag, suffix = ("--no-adaln-zero", "noadaln") if shipped_on else ("--adaln-zero", "adaln")
+    changed, shipped = time_beside_the_shipped_rdp(tmp_path, [flag], suffix)
+    with_it, without = (shipped, changed) if shipped_on else (changed, shipped)
+    assert "adaLN-Zero" in with_it["description"] and "adaLN-Zero" not in without["description"]
     # per layer: a 6-way modulation of the 128-wide tokens, less the two norms' affine weights;
     # and one projection of the two 18-feature frames
     per_layer = 128 * 6 * 128 + 6 * 128 - 2 * 2 * 128
-    assert changed["denoiser_params"] - shipped["denoiser_params"] == 4 * per_layer + 2 * 18 * 128 + 128
+    assert with_it["denoiser_params"] - without["denoiser_params"] == 4 * per_layer + 2 * 18 * 128 + 128
 
 
 @pytest.mark.slow
@@ -464,3 +469,19 @@ def test_stall_probe_splits_a_near_miss_into_position_and_angle():
     assert row["pc_done_by_position"] == pytest.approx(100 / 3)
     assert row["angle_error_deg"] == pytest.approx(10.0) and row["position_error_px"] == 0
     assert np.isnan(pose_summary([])["angle_error_deg"])
+
+
+@pytest.mark.slow
+def test_profile_benchmark_prints_its_three_tables():
+    def profile(calls: str) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, str(REPO / "benchmarks" / "profile_rdp.py"), "--calls", calls,
+               "--threads", "1"]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
+
+    run = profile("12")
+    assert run.returncode == 0, run.stderr[-2000:]
+    for table in ("1. image obs_encoder", "2. keypoints select_action", "3. keypoints select_action"):
+        assert table in run.stdout
+    assert "all shortcuts" in run.stdout and "4x128" in run.stdout and "2x128" in run.stdout
+    too_few = profile("4")
+    assert too_few.returncode == 2 and "--calls must be >= 12" in too_few.stderr
