@@ -69,7 +69,7 @@ class RollingDiffusionConfig(PreTrainedConfig):
             projection of all observation frames scales and shifts the layer's norms and gates its
             residual branches, from zero at initialisation (DiT's adaLN-Zero, the transformer form of
             Diffusion Policy's FiLM). A change of architecture: off by default, so older checkpoints
-            load as they were trained.
+            load as they were trained; configs/pusht_keypoints.json turns it on.
         noise_schedule: ``"cosine"`` or ``"squaredcos_cap_v2"`` (Diffusion Policy's DDPM schedule over
             ``num_train_timesteps`` steps, mapped onto [0, 1]).
         num_train_timesteps: the discretisation of ``"squaredcos_cap_v2"``.
