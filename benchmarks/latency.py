@@ -83,6 +83,12 @@ class Switch(NamedTuple):
     words: str  # added to RDP's description
     does: str  # for --help
 
+    def flag_for(self, on: bool) -> str:
+        return self.flag if on else "--no-" + self.flag[2:]  # argparse.BooleanOptionalAction's pair
+
+    def suffix_for(self, on: bool) -> str:
+        return self.suffix if on else "_no" + self.suffix[1:]
+
 
 SWITCHES = {  # keyed by config field
     "global_cond": Switch("--global-cond", "_gc", "global cond",
@@ -102,14 +108,6 @@ def describe_rdp(c: RollingDiffusionConfig) -> str:
 def switched(args: argparse.Namespace) -> dict[str, bool]:
     """The ``SWITCHES`` this run sets, on or off; the others keep the config's value."""
     return {field: getattr(args, field) for field in SWITCHES if getattr(args, field) is not None}
-
-
-def switch_flag(field: str, on: bool) -> str:
-    return SWITCHES[field].flag if on else "--no-" + SWITCHES[field].flag[2:]
-
-
-def switch_suffix(field: str, on: bool) -> str:
-    return SWITCHES[field].suffix if on else "_no" + SWITCHES[field].suffix[1:]
 
 
 def run_setting(setting: str, args: argparse.Namespace) -> tuple[list[Result], list[str], dict[str, float]]:
@@ -239,7 +237,7 @@ def setting_command(args: argparse.Namespace, setting: str) -> list[str]:
             "--dp-ddpm-chunks", str(args.dp_ddpm_chunks), "--threads", str(args.threads),
             "--rate", str(args.rate), "--device", args.device, "--horizon", str(args.horizon),
             *(["--dim-model", str(args.dim_model)] if args.dim_model else []),
-            *(switch_flag(field, on) for field, on in switched(args).items()),
+            *(SWITCHES[field].flag_for(on) for field, on in switched(args).items()),
             "--seed", str(args.seed),
             "--out-dir", str(args.out_dir), "--no-plot"]
 
@@ -253,7 +251,7 @@ def main() -> None:
               + (f"_{args.threads}thr" if args.threads != 2 else "")
               + (f"_w{args.horizon}" if args.horizon != HORIZON else "")
               + (f"_d{args.dim_model}" if args.dim_model else "")
-              + "".join(switch_suffix(field, on) for field, on in switched(args).items())
+              + "".join(SWITCHES[field].suffix_for(on) for field, on in switched(args).items())
               + (f"_{args.device_type}" if args.device_type != "cpu" else ""))
     all_results, all_ok = {}, True
     if len(args.settings) > 1:
