@@ -133,8 +133,10 @@ class AdaLNZeroLayer(nn.Module):
         """``attend``: the self-attention of the normed tokens, ``self_attn`` by default; the exporter
         passes its constant-shape one and runs the layer on tokens as rows."""
         m, dim = self.modulation(c), self.linear1.in_features  # a constant, not a traced size
-        # sliced at constants: chunk would trace its sizes through Shape nodes in the exported graph
-        shift1, scale1, gate1, shift2, scale2, gate2 = (m[..., i * dim:(i + 1) * dim] for i in range(6))
+        if torch.jit.is_tracing():  # sliced at constants: chunk traces its sizes through Shape nodes
+            shift1, scale1, gate1, shift2, scale2, gate2 = (m[..., i * dim:(i + 1) * dim] for i in range(6))
+        else:  # chunk's backward writes one gradient; six slices' would each zero-fill all of m's
+            shift1, scale1, gate1, shift2, scale2, gate2 = m.chunk(6, dim=-1)
         h = self.norm1(x) * (1 + scale1) + shift1
         x = x + gate1 * self.dropout(attend(h) if attend else self.self_attn(h, h, h, need_weights=False)[0])
         h = self.norm2(x) * (1 + scale2) + shift2
