@@ -8,7 +8,7 @@ between runs), with the same weights on both sides:
 1. Image encoder, channels-last (``channels_last_inference=true``, the default) against the default
    layout: p50 / p99 ms of ``obs_encoder`` at batch 1.
 2. Keypoints ``select_action`` on standard transformer layers (``adaln_zero`` off: adaLN-Zero's
-   modulated layers run as plain modules, with none of these shortcuts), with the shipped path's
+   modulated layers take none of these shortcuts; table 4 times their own), with the shipped path's
    shortcuts (ReLU feed-forward layers, as configs/pusht_keypoints.json sets; each layer's fused op
    called directly, on weights stored ``(in, out)``-contiguous; scheduler scales precomputed and folded
    in ``set_timesteps``), then with those undone one at a time, each row on top of the one before: GELU
@@ -17,6 +17,8 @@ between runs), with the same weights on both sides:
    op.
 3. Keypoints ``select_action`` under the torch profiler: CPU time per call and the share spent inside
    the transformer layers, for the 4-layer denoiser of table 2 and a 2-layer one.
+4. Keypoints ``select_action`` with the shipped config's adaLN-Zero layers: their inference path
+   (``inference_speedups.adaln_zero_layers``) against the layers' own modules.
 
 Random weights, normalised random observations, ``inference_mode``, the settings of latency.py; the
 denoiser of the shipped config, each call on ``--threads`` threads (its ``inference_threads`` is not
@@ -101,6 +103,22 @@ def layers_ab(calls: int) -> dict[str, np.ndarray]:
     return interleaved({name: cycling(p.select_action, "keypoints") for name, p in policies.items()}, calls)
 
 
+def adaln_ab(calls: int) -> dict[str, np.ndarray]:
+    """adaLN-Zero's inference path against its modules, on the same weights (``make`` seeds them)."""
+    if not shipped_fields("keypoints").get("adaln_zero"):
+        raise SystemExit("configs/pusht_keypoints.json ships no adaln_zero: table 4 has no layers to time")
+    policies = {"inference path": make("keypoints"), "AdaLNZeroLayer modules": make("keypoints")}
+    encoder = policies["AdaLNZeroLayer modules"].model.denoiser.encoder
+
+    def modules(x: Tensor, c: Tensor) -> Tensor:
+        for layer in encoder.layers:
+            x = layer(x, c)
+        return x
+
+    encoder.forward = modules
+    return interleaved({name: cycling(p.select_action, "keypoints") for name, p in policies.items()}, calls)
+
+
 def layer_share(n_layers: int, calls: int) -> tuple[float, float]:
     """(CPU ms per select_action call, fraction inside the transformer layers), under the profiler."""
     policy = make("keypoints", **STANDARD_LAYERS, n_layers=n_layers)
@@ -145,6 +163,8 @@ def main() -> None:
         ms, share = layer_share(n_layers, args.calls // 2)
         print(f"{n_layers}x128{'':<7} {ms:>12.2f} {share:>9.0%} {ms * share / n_layers:>9.2f} "
               f"{ms * (1 - share):>8.2f}")
+    print_ab("4. keypoints select_action: adaLN-Zero layers (the shipped config)", adaln_ab(args.calls),
+             "AdaLNZeroLayer modules")
 
 
 if __name__ == "__main__":

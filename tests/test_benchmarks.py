@@ -472,7 +472,7 @@ def test_stall_probe_splits_a_near_miss_into_position_and_angle():
 
 
 @pytest.mark.slow
-def test_profile_benchmark_prints_its_three_tables():
+def test_profile_benchmark_prints_its_four_tables():
     def profile(calls: str) -> subprocess.CompletedProcess:
         cmd = [sys.executable, str(REPO / "benchmarks" / "profile_rdp.py"), "--calls", calls,
                "--threads", "1"]
@@ -480,8 +480,10 @@ def test_profile_benchmark_prints_its_three_tables():
 
     run = profile("12")
     assert run.returncode == 0, run.stderr[-2000:]
-    for table in ("1. image obs_encoder", "2. keypoints select_action", "3. keypoints select_action"):
+    for table in ("1. image obs_encoder", "2. keypoints select_action", "3. keypoints select_action",
+                  "4. keypoints select_action: adaLN-Zero"):
         assert table in run.stdout
     assert "all shortcuts" in run.stdout and "4x128" in run.stdout and "2x128" in run.stdout
+    assert "inference path" in run.stdout and "AdaLNZeroLayer modules" in run.stdout
     too_few = profile("4")
     assert too_few.returncode == 2 and "--calls must be >= 12" in too_few.stderr

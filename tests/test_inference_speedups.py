@@ -1,6 +1,6 @@
 """The inference-only shortcuts change speed, never results: channels-last convolutions in eval mode,
-the cached per-row time embedding, the transformer layers' fused op and their weights' layout, and the
-per-call intra-op thread count."""
+the cached per-row time embedding, the transformer layers' fused op, the adaLN-Zero layers' inference path
+and their weights' layout, and the per-call intra-op thread count."""
 
 from __future__ import annotations
 
@@ -119,6 +119,44 @@ def test_fused_layers_give_the_module_path_and_training_keeps_it(activation):
     torch.testing.assert_close(fused, module.detach(), rtol=1e-6, atol=1e-6)
     for h in hooks:
         h.remove()
+    # Training runs the modules (dropout on): two passes differ, and gradients reach every layer.
+    policy.train()
+    out = den(x, tau, cond)
+    assert not torch.equal(out, den(x, tau, cond))
+    out.sum().backward()
+    assert all(p.grad is not None for p in den.encoder.parameters())
+
+
+@pytest.mark.parametrize("activation", ["gelu", "relu"])
+def test_adaln_zero_inference_path_gives_the_module_path_and_follows_new_weights(activation):
+    torch.manual_seed(0)
+    policy = RollingDiffusionPolicy(small_config(adaln_zero=True, dropout=0.1,
+                                                 feedforward_activation=activation)).eval()
+    den = policy.model.denoiser
+    for layer in den.encoder.layers:  # off adaLN-Zero's zero start, or every layer is the identity
+        torch.nn.init.normal_(layer.modulation[1].weight, std=0.2)
+        torch.nn.init.normal_(layer.modulation[1].bias, std=0.2)
+    x, tau, cond = torch.randn(3, 8, 2), torch.rand(3, 8), torch.randn(3, 2, den.cond_in.in_features)
+    calls = []
+    hooks = [layer.register_forward_hook(lambda *_: calls.append(1)) for layer in den.encoder.layers]
+    with torch.inference_mode():
+        fast = den(x, tau, cond)
+    assert not calls, "at inference the layers run as one function, not through their modules"
+    with torch.enable_grad():  # grad on: the modules' own path (eval, so dropout is off)
+        module = den(x, tau, cond).detach()
+    assert len(calls) == len(den.encoder.layers)
+    torch.testing.assert_close(fast, module, rtol=1e-5, atol=1e-5)
+    for h in hooks:
+        h.remove()
+    # The stacked modulation is cached: an in-place edit of one layer's must reach the next call.
+    with torch.no_grad():
+        den.encoder.layers[1].modulation[1].bias.add_(0.5)
+    with torch.inference_mode():
+        edited = den(x, tau, cond)
+    with torch.enable_grad():
+        module = den(x, tau, cond).detach()
+    assert not torch.allclose(edited, fast, atol=1e-3)
+    torch.testing.assert_close(edited, module, rtol=1e-5, atol=1e-5)
     # Training runs the modules (dropout on): two passes differ, and gradients reach every layer.
     policy.train()
     out = den(x, tau, cond)

@@ -17,7 +17,7 @@ import torch.nn.functional as F  # noqa: N812
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from torch import Tensor, nn
 
-from .inference_speedups import encoder_layers, set_linear_layout
+from .inference_speedups import adaln_zero_layers, encoder_layers, set_linear_layout
 
 
 class RollingTransformerDenoiser(nn.Module):
@@ -153,6 +153,8 @@ class AdaLNZeroEncoder(nn.Module):
                                     for _ in range(n_layers))
 
     def forward(self, x: Tensor, c: Tensor) -> Tensor:
+        if not (self.training or torch.is_grad_enabled()):
+            return adaln_zero_layers(self, x, c)  # inference: the same values, fewer ops
         for layer in self.layers:
             x = layer(x, c)
         return x
