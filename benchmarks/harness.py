@@ -6,6 +6,7 @@ On an accelerator every call is timed to a synchronize, so its time is the whole
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import os
 import platform
@@ -143,13 +144,14 @@ def machine_info(threads: int, device: str = "cpu") -> dict[str, str | int | flo
             "threads": threads, "python": platform.python_version()}
 
 
-def interleaved(fns: dict[str, Callable[[], object]], calls: int, rounds: int = 6) -> dict[str, np.ndarray]:
+def interleaved(fns: dict[str, Callable[[], object]], calls: int, rounds: int = 6,
+                grad: bool = False) -> dict[str, np.ndarray]:
     """Per-call ms of each function, ``calls`` each, alternating in ``rounds`` blocks after a warm-up.
     Each round starts with the next function, so none always runs first (that one runs measurably slower
-    on this VM)."""
+    on this VM). Under ``inference_mode`` unless ``grad`` (training updates)."""
     times = {name: [] for name in fns}
     names = list(fns)
-    with torch.inference_mode():
+    with contextlib.nullcontext() if grad else torch.inference_mode():
         for fn in fns.values():
             for _ in range(5):
                 fn()

@@ -487,3 +487,21 @@ def test_profile_benchmark_prints_its_four_tables():
     assert "inference path" in run.stdout and "AdaLNZeroLayer modules" in run.stdout
     too_few = profile("4")
     assert too_few.returncode == 2 and "--calls must be >= 12" in too_few.stderr
+
+
+@pytest.mark.slow
+def test_train_step_benchmark_times_rdp_beside_both_dp_sizes(tmp_path):
+    def train_step(*extra: str) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, str(REPO / "benchmarks" / "train_step.py"), "--rounds", "2", "--steps", "1",
+               "--batch-size", "8", "--out", str(tmp_path / "step.json"), *extra]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
+
+    run = train_step()
+    assert run.returncode == 0, run.stderr[-2000:]
+    rows = {row["policy"]: row for row in json.loads((tmp_path / "step.json").read_text())["rows"]}
+    assert set(rows) == {"RDP (shipped)", "RDP, adaln_zero off", "DP (64, 128, 256)", "DP (256, 512, 1024)"}
+    assert rows["DP (64, 128, 256)"]["vs_dp"] == 1.0 and all(row["p50_ms"] > 0 for row in rows.values())
+    assert rows["RDP (shipped)"]["params"] > rows["RDP, adaln_zero off"]["params"]
+    assert "RDP (shipped)" in run.stdout
+    refused = train_step("--rounds", "0")
+    assert refused.returncode == 2 and "--rounds must be >= 1" in refused.stderr
