@@ -95,6 +95,7 @@ def latencies(pts: list[dict], calls: int, threads: int) -> dict[str, np.ndarray
 
 def plot(report: dict, path: Path) -> None:
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -111,6 +112,9 @@ def plot(report: dict, path: Path) -> None:
                 ax.annotate(r["label"].split()[-1], (r["p99_ms"], r[key]), textcoords="offset points",
                             xytext=(4, 4), fontsize=8)
             ax.set_xscale("log")
+            ax.xaxis.set_major_locator(matplotlib.ticker.LogLocator(subs=(1, 2, 5)))  # 1, 2, 5, 10, ...
+            ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # 2 to 9 x 10^k overlap
             ax.set_xlabel("p99 latency per control step (ms, batch 1, log scale)")
             ax.set_ylabel(name)
             ax.grid(alpha=0.3, which="both")
