@@ -108,14 +108,8 @@ def adaln_ab(calls: int) -> dict[str, np.ndarray]:
     if not shipped_fields("keypoints").get("adaln_zero"):
         raise SystemExit("configs/pusht_keypoints.json ships no adaln_zero: table 4 has no layers to time")
     policies = {"inference path": make("keypoints"), "AdaLNZeroLayer modules": make("keypoints")}
-    encoder = policies["AdaLNZeroLayer modules"].model.denoiser.encoder
-
-    def modules(x: Tensor, c: Tensor) -> Tensor:
-        for layer in encoder.layers:
-            x = layer(x, c)
-        return x
-
-    encoder.forward = modules
+    den = policies["AdaLNZeroLayer modules"].model.denoiser
+    den.inference_layers = den.encoder.__call__
     return interleaved({name: cycling(p.select_action, "keypoints") for name, p in policies.items()}, calls)
 
 
@@ -124,9 +118,9 @@ def layer_share(n_layers: int, calls: int) -> tuple[float, float]:
     policy = make("keypoints", **STANDARD_LAYERS, n_layers=n_layers)
     layers = policy.model.denoiser.inference_layers
 
-    def recorded(x: Tensor) -> Tensor:
+    def recorded(x: Tensor, c: Tensor | None = None) -> Tensor:
         with torch.profiler.record_function("rdp.layers"):
-            return layers(x)
+            return layers(x, c)
 
     policy.model.denoiser.inference_layers = recorded
     obs = random_observation(SETTINGS["keypoints"])

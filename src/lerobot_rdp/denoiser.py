@@ -82,15 +82,15 @@ class RollingTransformerDenoiser(nn.Module):
         if self.global_cond_in is not None:
             tokens = tokens + self.global_cond_in(cond.flatten(1)).unsqueeze(1)
         x = torch.cat([self.cond_in(cond), tokens], dim=1) + self.pos_embed
+        c = None
         if self.adaln_cond_in is not None:
             frames = self.adaln_cond_in(cond.flatten(1)).unsqueeze(1)  # (B, 1, D)
             # repeat, not expand: a constant Tile in the exported graph, where expand traces its shape
             c = torch.cat([frames.repeat(1, self.n_obs_steps, 1), frames + time_emb], dim=1)
-            x = self.encoder(x, c)
-        elif self.training or torch.is_grad_enabled():
-            x = self.encoder(x)
+        if self.training or torch.is_grad_enabled():
+            x = self.encoder(x) if c is None else self.encoder(x, c)
         else:
-            x = self.inference_layers(x)
+            x = self.inference_layers(x, c)
         return self.head(self.norm_out(x[:, self.n_obs_steps :]))
 
     def train(self, mode: bool = True) -> RollingTransformerDenoiser:
@@ -100,9 +100,10 @@ class RollingTransformerDenoiser(nn.Module):
         set_linear_layout(self.layer_linear_weights(), inference=not mode)
         return self
 
-    def inference_layers(self, x: Tensor) -> Tensor:
-        """``self.encoder(x)`` at inference, fused where it can be (``inference_speedups.encoder_layers``)."""
-        return encoder_layers(self.encoder, x)
+    def inference_layers(self, x: Tensor, c: Tensor | None = None) -> Tensor:
+        """``self.encoder(x)`` (adaLN-Zero's: ``self.encoder(x, c)``) at inference, with fewer ops
+        (``inference_speedups.encoder_layers``, ``adaln_zero_layers``)."""
+        return encoder_layers(self.encoder, x) if c is None else adaln_zero_layers(self.encoder, x, c)
 
     def layer_linear_weights(self) -> list[nn.Parameter]:
         """The ``(out, in)`` weights of the transformer layers' projections (QKV, out, feed-forward)."""
@@ -153,8 +154,6 @@ class AdaLNZeroEncoder(nn.Module):
                                     for _ in range(n_layers))
 
     def forward(self, x: Tensor, c: Tensor) -> Tensor:
-        if not (self.training or torch.is_grad_enabled()):
-            return adaln_zero_layers(self, x, c)  # inference: the same values, fewer ops
         for layer in self.layers:
             x = layer(x, c)
         return x
