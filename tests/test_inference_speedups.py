@@ -99,6 +99,33 @@ def test_time_embedding_cache_follows_new_weights():
     torch.testing.assert_close(rollout(policy), rollout(other), rtol=1e-6, atol=1e-6)
 
 
+def inference_and_module_outputs(den: torch.nn.Module, x: torch.Tensor, tau: torch.Tensor,
+                                 cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The denoiser's output at inference, which must not go through the layer modules, and through
+    them (grad on, eval mode so dropout is off)."""
+    calls = []
+    hooks = [layer.register_forward_hook(lambda *_: calls.append(1)) for layer in den.encoder.layers]
+    with torch.inference_mode():
+        fast = den(x, tau, cond)
+    assert not calls, "at inference the layers run without their modules' forward"
+    with torch.enable_grad():
+        module = den(x, tau, cond).detach()
+    assert len(calls) == len(den.encoder.layers)
+    for h in hooks:
+        h.remove()
+    return fast, module
+
+
+def assert_training_runs_the_modules(policy: RollingDiffusionPolicy, x: torch.Tensor, tau: torch.Tensor,
+                                     cond: torch.Tensor) -> None:
+    """Training runs the modules (dropout on): two passes differ, and gradients reach every layer."""
+    den = policy.train().model.denoiser
+    out = den(x, tau, cond)
+    assert not torch.equal(out, den(x, tau, cond))
+    out.sum().backward()
+    assert all(p.grad is not None for p in den.encoder.parameters())
+
+
 @pytest.mark.parametrize("activation", ["gelu", "relu"])
 def test_fused_layers_give_the_module_path_and_training_keeps_it(activation):
     torch.manual_seed(0)
@@ -108,23 +135,9 @@ def test_fused_layers_give_the_module_path_and_training_keeps_it(activation):
     assert all(layer.activation_relu_or_gelu == code for layer in den.encoder.layers)
     x, tau = torch.randn(3, 8, 2), torch.rand(3, 8)
     cond = torch.randn(3, policy.config.n_obs_steps, policy.model.obs_encoder.feature_dim)
-    calls = []
-    hooks = [layer.register_forward_hook(lambda *_: calls.append(1)) for layer in den.encoder.layers]
-    with torch.inference_mode():
-        fused = den(x, tau, cond)
-    assert not calls, "at inference the layers' op is called directly, not through the modules"
-    with torch.enable_grad():  # grad on: the modules' own path (eval, so dropout is off)
-        module = den(x, tau, cond)
-    assert len(calls) == len(den.encoder.layers)
-    torch.testing.assert_close(fused, module.detach(), rtol=1e-6, atol=1e-6)
-    for h in hooks:
-        h.remove()
-    # Training runs the modules (dropout on): two passes differ, and gradients reach every layer.
-    policy.train()
-    out = den(x, tau, cond)
-    assert not torch.equal(out, den(x, tau, cond))
-    out.sum().backward()
-    assert all(p.grad is not None for p in den.encoder.parameters())
+    fused, module = inference_and_module_outputs(den, x, tau, cond)
+    torch.testing.assert_close(fused, module, rtol=1e-6, atol=1e-6)
+    assert_training_runs_the_modules(policy, x, tau, cond)
 
 
 @pytest.mark.parametrize("activation", ["gelu", "relu"])
@@ -137,17 +150,8 @@ def test_adaln_zero_inference_path_gives_the_module_path_and_follows_new_weights
         torch.nn.init.normal_(layer.modulation[1].weight, std=0.2)
         torch.nn.init.normal_(layer.modulation[1].bias, std=0.2)
     x, tau, cond = torch.randn(3, 8, 2), torch.rand(3, 8), torch.randn(3, 2, den.cond_in.in_features)
-    calls = []
-    hooks = [layer.register_forward_hook(lambda *_: calls.append(1)) for layer in den.encoder.layers]
-    with torch.inference_mode():
-        fast = den(x, tau, cond)
-    assert not calls, "at inference the layers run as one function, not through their modules"
-    with torch.enable_grad():  # grad on: the modules' own path (eval, so dropout is off)
-        module = den(x, tau, cond).detach()
-    assert len(calls) == len(den.encoder.layers)
+    fast, module = inference_and_module_outputs(den, x, tau, cond)
     torch.testing.assert_close(fast, module, rtol=1e-5, atol=1e-5)
-    for h in hooks:
-        h.remove()
     # The stacked modulation is cached: an in-place edit of one layer's must reach the next call.
     with torch.no_grad():
         den.encoder.layers[1].modulation[1].bias.add_(0.5)
@@ -157,12 +161,7 @@ def test_adaln_zero_inference_path_gives_the_module_path_and_follows_new_weights
         module = den(x, tau, cond).detach()
     assert not torch.allclose(edited, fast, atol=1e-3)
     torch.testing.assert_close(edited, module, rtol=1e-5, atol=1e-5)
-    # Training runs the modules (dropout on): two passes differ, and gradients reach every layer.
-    policy.train()
-    out = den(x, tau, cond)
-    assert not torch.equal(out, den(x, tau, cond))
-    out.sum().backward()
-    assert all(p.grad is not None for p in den.encoder.parameters())
+    assert_training_runs_the_modules(policy, x, tau, cond)
 
 
 def test_eval_layout_keeps_values_and_saves_ordinary_tensors(tmp_path):
