@@ -50,16 +50,20 @@ from baselines import DP_ARGS, DP_CHI_ARGS
 from lerobot_rdp.configuration_rolling_diffusion import RollingDiffusionConfig
 from lerobot_rdp.lr_schedules import CONSTANT_THEN_LINEAR_DECAY
 from lerobot_rdp.pusht.lerobot_runs import (
-    BIN,
+    CONSTANT_SCHEDULES,
     MISS_LEGEND,
     cached_eval,
     import_pusht_once,
+    last_train_config,
     log_records,
     measure_seconds_per_step,
     over_seeds,
+    resume_command,
     run,
     run_env,
+    schedule_of,
     train_command,
+    train_config,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -150,24 +154,6 @@ def thread_split(name: str, args: argparse.Namespace) -> tuple[list[str], dict[s
     if name == "rdp":
         return [f"--policy.training_threads={args.train_threads or 'null'}"], ENV
     return [], dict(ENV, OMP_NUM_THREADS=str(args.train_threads)) if args.train_threads else ENV
-
-
-CONSTANT_SCHEDULES = ("constant_with_warmup",)  # LeRobot schedules whose rate ignores the budget
-
-
-def train_config(ckpt_dir: Path) -> Path:
-    """The train config a checkpoint (``<run>/checkpoints/<step>``) was saved with."""
-    return ckpt_dir / "pretrained_model" / "train_config.json"
-
-
-def last_train_config(run_dir: Path) -> Path:
-    """The train config of a run's last checkpoint: what ``--resume=true`` goes on from."""
-    return train_config(run_dir / "checkpoints" / "last")
-
-
-def schedule_of(config: Path) -> str | None:
-    """The LeRobot learning-rate schedule a train config names."""
-    return (json.loads(config.read_text()).get("scheduler") or {}).get("type")
 
 
 def branch_minutes_path(out: Path, name: str) -> Path:
@@ -286,9 +272,8 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     part = len(list(out.glob(f"{name}_train_part*.log")))
     log = out / f"{name}_train_part{part}.log"
     if done:
-        run([BIN / "lerobot-train", f"--config_path={last_train_config(run_dir)}", "--resume=true",
-             f"--steps={plan['steps']}", f"--output_dir={run_dir}", *anneal_args(plan),
-             *plan.get("resume_args", [])], log, env)
+        run(resume_command(run_dir, plan["steps"], *anneal_args(plan), *plan.get("resume_args", [])), log,
+            env)
     else:
         shutil.rmtree(run_dir, ignore_errors=True)  # a run stopped before its first checkpoint
         if plan.get("anneal_steps"):

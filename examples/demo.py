@@ -9,8 +9,10 @@ lerobot-eval on gym-pusht, and print the score and the per-step latency.
 
 The training budget is wall-clock: a short run measures this machine's seconds per step first, and the
 demo trains as many steps as fit in DEMO_MINUTES, up to the config's `steps`, so that the learning-rate
-schedule ends with the budget on a slow machine as on a fast one. It then evaluates the checkpoint on
-DEMO_SEEDS (default 1000 2000) x DEMO_EPISODES (default 50) gym-pusht episodes.
+schedule ends with the budget on a slow machine as on a fast one. Where the run was faster than that
+measurement (a machine whose first steps are its slowest) and the rate is constant, it goes on from its
+checkpoint for the minutes left. It then evaluates the checkpoint on DEMO_SEEDS (default 1000 2000) x
+DEMO_EPISODES (default 50) gym-pusht episodes.
 
 Everything goes under outputs/demo/. A finished import is reused; a finished training run is not
 overwritten (the run gets a new folder).
@@ -25,17 +27,21 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_rdp.pusht.lerobot_runs import dataset_args as lerobot_dataset_args
 from lerobot_rdp.pusht.lerobot_runs import (
+    CONSTANT_SCHEDULES,
     eval_command,
     import_pusht_once,
+    last_train_config,
     measure_seconds_per_step,
     over_seeds,
+    resume_command,
     run,
     run_env,
+    schedule_of,
     train_command,
     video_decoder_note,
 )
+from lerobot_rdp.pusht.lerobot_runs import dataset_args as lerobot_dataset_args
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "outputs" / "demo"
@@ -85,21 +91,54 @@ def latency_ms(checkpoint: Path) -> dict[str, float]:
     return {"p50": float(np.median(times)), "p99": float(np.percentile(times, 99))}
 
 
+def budget_minutes() -> float:
+    minutes = float(os.environ.get("DEMO_MINUTES", "35"))
+    if not minutes > 0:
+        raise SystemExit(f"DEMO_MINUTES must be a positive number of minutes, not {minutes}")
+    return minutes
+
+
+def config_steps() -> int:
+    return int(json.loads(CONFIG.read_text())["steps"])
+
+
 def planned_steps(train_dir: Path) -> tuple[int, float | None]:
     """DEMO_STEPS if set; otherwise as many steps as fit in DEMO_MINUTES here, up to the config's."""
     if steps := os.environ.get("DEMO_STEPS"):
         return int(steps), None
-    minutes = float(os.environ.get("DEMO_MINUTES", "35"))
-    if not minutes > 0:
-        raise SystemExit(f"DEMO_MINUTES must be a positive number of minutes, not {minutes}")
+    minutes = budget_minutes()
     seconds = measure_seconds_per_step([f"--config_path={CONFIG}", *dataset_args()],
                                        train_dir.with_name(train_dir.name + "_pace"),
                                        train_dir.with_name(train_dir.name + "_pace.log"), demo_env())
-    cap = int(json.loads(CONFIG.read_text())["steps"])
+    cap = config_steps()
     steps = min(cap, max(100, int(minutes * 60 / seconds) // 100 * 100))
     print(f"{seconds:.3f} s per step here: {steps} steps fit in {minutes:g} minutes (config: {cap})",
           flush=True)
     return steps, seconds
+
+
+def steps_within(steps: int, seconds_taken: float, seconds_left: float, cap: int) -> int:
+    """How far a run of ``steps`` that took ``seconds_taken`` can go on in ``seconds_left``, in hundreds of
+    steps, up to ``cap``: at the pace it just kept, its start-up counted in, which a resume pays again."""
+    if not (steps > 0 and seconds_taken > 0):
+        raise ValueError(f"a finished run has steps and time: {steps} steps in {seconds_taken} s")
+    more = int(max(0.0, seconds_left) * steps / seconds_taken) // 100 * 100
+    return max(steps, min(cap, steps + more))
+
+
+def train_on(train_dir: Path, steps: int, seconds_taken: float, seconds_left: float, cap: int) -> int:
+    """Go on from the run's last checkpoint while the budget lasts; the steps it ends at. Only a constant
+    rate goes on unchanged: a decaying one is set by the run's own step count, so such a run stops."""
+    target = steps_within(steps, seconds_taken, seconds_left, cap)
+    if target == steps:
+        return steps
+    if (schedule := schedule_of(last_train_config(train_dir))) not in CONSTANT_SCHEDULES:
+        print(f"{seconds_left / 60:.1f} minutes left, but the {schedule!r} schedule ends with its {steps} "
+              "steps: not trained on", flush=True)
+        return steps
+    print(f"{seconds_left / 60:.1f} minutes left: training on to {target} steps", flush=True)
+    run(resume_command(train_dir, target), env=demo_env())
+    return target
 
 
 def evaluate(checkpoint: Path, eval_root: Path, seeds: list[int], episodes: int) -> dict:
@@ -128,6 +167,9 @@ def main() -> None:
     steps, seconds_per_step = planned_steps(train_dir)
     t0 = time.time()
     run(train_command([f"--config_path={CONFIG}"], dataset_args(), train_dir, steps), env=demo_env())
+    if seconds_per_step is not None:  # a budget of minutes, not DEMO_STEPS
+        taken = time.time() - t0
+        steps = train_on(train_dir, steps, taken, budget_minutes() * 60 - taken, config_steps())
     train_min = (time.time() - t0) / 60
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
     scores = evaluate(checkpoint, train_dir / "eval", seeds, episodes)

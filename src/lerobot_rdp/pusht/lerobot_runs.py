@@ -92,6 +92,30 @@ def train_command(policy_args: list[str], data_args: list[str], output_dir: Path
             f"--save_freq={save_freq or steps}", f"--output_dir={output_dir}", *extra]
 
 
+CONSTANT_SCHEDULES = ("constant_with_warmup",)  # LeRobot schedules whose rate ignores the budget
+
+
+def train_config(ckpt_dir: Path) -> Path:
+    """The train config a checkpoint (``<run>/checkpoints/<step>``) was saved with."""
+    return ckpt_dir / "pretrained_model" / "train_config.json"
+
+
+def last_train_config(run_dir: Path) -> Path:
+    """The train config of a run's last checkpoint: what ``--resume=true`` goes on from."""
+    return train_config(run_dir / "checkpoints" / "last")
+
+
+def schedule_of(config: Path) -> str | None:
+    """The LeRobot learning-rate schedule a train config names."""
+    return (json.loads(config.read_text()).get("scheduler") or {}).get("type")
+
+
+def resume_command(run_dir: Path, steps: int, *extra: str) -> list[str]:
+    """``lerobot-train`` going on from ``run_dir``'s last checkpoint to ``steps`` in all."""
+    return [str(BIN / "lerobot-train"), f"--config_path={last_train_config(run_dir)}", "--resume=true",
+            f"--steps={steps}", f"--output_dir={run_dir}", *extra]
+
+
 def eval_command(checkpoint: Path, variant: str, seed: int, episodes: int, output_dir: Path,
                  *overrides: str) -> list[str]:
     """``lerobot-eval`` on gym-pusht, on the CPU, with the env observation that matches ``variant``.
