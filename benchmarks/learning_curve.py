@@ -8,6 +8,7 @@
     python benchmarks/learning_curve.py --raw-weights   # also score RDP's last checkpoint without EMA
     python benchmarks/learning_curve.py --policies rdp --rdp-arg=--policy.num_noise_draws=4
     python benchmarks/learning_curve.py --no-train --include outputs/learning_curve/other/learning_curve.json
+    python benchmarks/learning_curve.py --no-train --include other.json --include-label "DP ("   # its DP only
     python benchmarks/learning_curve.py --policies rdp --steps 24921 --checkpoints 3 --anneal-steps 8307 \
         --branch-from outputs/learning_curve/other/rdp/checkpoints/016614 --out-dir outputs/learning_curve/a
 
@@ -332,6 +333,17 @@ def included_curves(path: Path, variant: str, episodes: int, seeds: list[int]) -
     return curves
 
 
+def chosen_curves(included: dict[str, list[dict]], texts: list[str], source: Path) -> dict[str, list[dict]]:
+    """The included curves whose label starts with one of ``texts`` (all of them when none is given); a
+    text that picks none is refused, so a misspelt one cannot drop a baseline from the plot unnoticed."""
+    if not texts:
+        return included
+    if missed := [t for t in texts if not any(label.startswith(t) for label in included)]:
+        raise SystemExit(f"--include-label {missed}: no curve of {source} has a label that starts so; its "
+                         f"labels: {list(included)}")
+    return {label: points for label, points in included.items() if label.startswith(tuple(texts))}
+
+
 def add_included(curves: dict[str, list[dict]], included: dict[str, list[dict]], source: Path) -> None:
     """Add another run's curves; one whose label this run already uses is named after its file, so
     neither curve replaces the other (two runs of one label differ in what the label leaves out)."""
@@ -472,6 +484,9 @@ def main() -> None:
                    help="also plot the curves of another run's learning_curve.json (same variant and "
                         "episodes, "
                         "evaluated on at least this run's seeds: it is scored on these only)")
+    p.add_argument("--include-label", action="append", default=[], metavar="TEXT",
+                   help="of the --include files, plot only the curves whose label starts with TEXT "
+                        "(repeatable), e.g. --include-label 'DP ('")
     p.add_argument("--out-dir", type=Path, default=None)
     p.add_argument("--zarr",
                    default=str(REPO.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr"))
@@ -503,7 +518,8 @@ def main() -> None:
             if args.raw_weights and name == "rdp":
                 curves[label + ", raw weights (no EMA)"] = curve(name, args, out, raw=True)
     for path in args.include:
-        add_included(curves, included_curves(path, args.variant, args.episodes, args.eval_seeds), path)
+        included = included_curves(path, args.variant, args.episodes, args.eval_seeds)
+        add_included(curves, chosen_curves(included, args.include_label, path), path)
     import platform
 
     report = {"variant": args.variant, "minutes_budget": None if args.steps else args.minutes,

@@ -264,6 +264,23 @@ def test_frontier_scores_a_point_from_its_cached_evaluations_with_near_misses(tm
     assert [o["seed"] for o in got["per_seed"]] == [1000, 2000]
 
 
+def test_learning_curve_plots_only_the_included_curves_it_is_asked_for():
+    """``--include-label``: another run's file can carry curves of several runs; only those asked for are
+    plotted, and a text that names none is refused rather than dropping the baseline silently."""
+    from learning_curve import chosen_curves  # benchmarks/, on sys.path
+
+    included = {"DP (lr 0.001, 44000 steps)": [{"step": 1}], "DP (lr 0.001, 4821 steps)": [{"step": 2}],
+                "RDP (lr 0.001, 6504 steps)": [{"step": 3}]}
+    source = Path("results/other.json")
+    assert chosen_curves(included, [], source) == included
+    assert list(chosen_curves(included, ["DP ("], source)) == ["DP (lr 0.001, 44000 steps)",
+                                                              "DP (lr 0.001, 4821 steps)"]
+    assert list(chosen_curves(included, ["DP (lr 0.001, 44000", "RDP"], source)) == [
+        "DP (lr 0.001, 44000 steps)", "RDP (lr 0.001, 6504 steps)"]
+    with pytest.raises(SystemExit, match=r"--include-label \['DDPM'\]: no curve of results/other.json"):
+        chosen_curves(included, ["DP (", "DDPM"], source)
+
+
 def test_learning_curve_keeps_an_included_curve_whose_label_this_run_uses():
     """Two runs one label describes (e.g. differing in a flag the label leaves out) are both kept."""
     from learning_curve import add_included  # benchmarks/, on sys.path
