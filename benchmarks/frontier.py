@@ -13,7 +13,10 @@ A control step is one ``select_action`` call: DP's calls that replan a chunk are
 that makes them, as a robot feels them, so DP's p99 is its replanning time and its p50 a queue read.
 
 Evaluations are cached under ``--out-dir`` per checkpoint and setting. Writes ``frontier.json`` and
-``frontier.png`` (score against p99 latency, log x). Run nothing else heavy beside the latency part.
+``frontier.png`` (score against p99 latency, log x); with ``--no-latency``, the scores alone in
+``frontier_scores.json``, such as the same checkpoints on more eval seeds
+(``--rdp-steps 1 --dp-steps 10 --eval-seeds 3000 4000 --no-latency``). Run nothing else heavy beside
+the latency part.
 """
 
 from __future__ import annotations
@@ -57,6 +60,31 @@ def score(pt: dict, args: argparse.Namespace, out: Path) -> dict:
                             cache_dir(out, pt) / f"seed{seed}_ep{args.episodes}", *pt["overrides"])
                 for seed in args.eval_seeds]
     return over_seeds(per_seed) | {"per_seed": per_seed}
+
+
+def scores_report(args: argparse.Namespace, rows: list[dict]) -> dict:
+    return {"date": datetime.now().strftime("%Y-%m-%d"), "platform": platform.machine(),
+            "episodes": args.episodes, "eval_seeds": args.eval_seeds,
+            "rdp_checkpoint": str(args.rdp_checkpoint), "dp_checkpoint": str(args.dp_checkpoint),
+            "training": {"RDP": training_of(args.rdp_checkpoint), "DP": training_of(args.dp_checkpoint)},
+            "points": rows}
+
+
+def print_scores(report: dict, path: Path) -> None:
+    """``--no-latency``: the points' scores alone, in their own file, so a full frontier's is kept."""
+    path.write_text(json.dumps(report, indent=2))
+    print(f"\nPush-T keypoints, {report['episodes']} episodes x seeds {report['eval_seeds']}; no latency")
+    for policy, trained in report["training"].items():
+        print(f"{policy} checkpoint: step {trained['step']} of {trained['planned_steps']}, "
+              f"lr {trained['lr']}")
+    print(f"{'point':<14} {'avg_max_reward':>15} {'pc_success':>11} {'pc_near_miss':>13} {'pc_far_miss':>12} "
+          f"{'reward / success per seed':>30}")
+    for r in report["points"]:
+        per_seed = ", ".join(f"{o['avg_max_reward']:.3f} / {o['pc_success']:.0f} %" for o in r["per_seed"])
+        print(f"{r['label']:<14} {r['avg_max_reward']:>15.3f} {r['pc_success']:>10.1f}% "
+              f"{r['pc_near_miss']:>12.1f}% {r['pc_far_miss']:>11.1f}% {per_seed:>30}")
+    print(MISS_LEGEND)
+    print(f"wrote {path}")
 
 
 def training_of(ckpt: Path) -> dict:
@@ -137,7 +165,7 @@ def main() -> None:
     p.add_argument("--calls", type=int, default=480, help="timed control steps per point")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-latency", action="store_true",
-                   help="only evaluate (the scores do not depend on load)")
+                   help="only evaluate (the scores do not depend on load): a table and frontier_scores.json")
     p.add_argument("--out-dir", type=Path, default=REPO / "outputs" / "frontier")
     args = p.parse_args()
     for name in ("rdp_checkpoint", "dp_checkpoint"):
@@ -148,6 +176,7 @@ def main() -> None:
     pts = points(args)
     rows = [{k: v for k, v in pt.items() if k != "ckpt"} | score(pt, args, args.out_dir) for pt in pts]
     if args.no_latency:
+        print_scores(scores_report(args, rows), args.out_dir / "frontier_scores.json")
         return
     times = latencies(pts, args.calls, args.threads)
     for row in rows:

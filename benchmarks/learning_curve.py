@@ -43,6 +43,7 @@ import json
 import re
 import shutil
 import sys
+from collections import Counter
 from datetime import datetime
 from pathlib import Path
 
@@ -310,6 +311,26 @@ def summarise(per_seed: list[dict]) -> dict:
     return {**over_seeds(per_seed), "per_seed": per_seed}
 
 
+def recurring_far_misses(points: list[dict]) -> list[tuple[int, int, int]]:
+    """``(eval seed, episode, checkpoints)`` of each start that was a far miss at two or more of a
+    curve's checkpoints, the most frequent first: a few hard starts failing again and again, rather than
+    misses spread at random, point at what the policy cannot do from there."""
+    counts = Counter((o["seed"], episode) for pt in points for o in pt.get("per_seed", [])
+                     for episode in o.get("far_miss_episodes", []))
+    return sorted(((seed, episode, n) for (seed, episode), n in counts.items() if n > 1),
+                  key=lambda t: (-t[2], t[0], t[1]))
+
+
+def print_recurring_far_misses(curves: dict[str, list[dict]]) -> None:
+    for label, points in curves.items():
+        recorded = [pt for pt in points
+                    if pt.get("per_seed") and all("far_miss_episodes" in o for o in pt["per_seed"])]
+        if recurring := recurring_far_misses(recorded):
+            starts = ", ".join(f"seed {seed} episode {episode} ({n}x)" for seed, episode, n in recurring)
+            print(f"{label}: far misses on the same start at several of its {len(recorded)} checkpoints: "
+                  f"{starts}")
+
+
 def included_curves(path: Path, variant: str, episodes: int, seeds: list[int]) -> dict[str, list[dict]]:
     """Another run's curves, scored on this run's eval seeds only, so both are averaged over the same
     episodes: a run evaluated on more seeds is cut down to these from its per-seed scores."""
@@ -543,6 +564,7 @@ def main() -> None:
                   f"{pt['avg_max_reward_std']:.3f} {pt['pc_success']:>6.1f} ± {pt['pc_success_std']:.1f} "
                   f"{misses}")
     print(MISS_LEGEND)
+    print_recurring_far_misses(curves)
     print(f"\nwrote {out / 'learning_curve.json'} and {out / 'learning_curve.png'}")
 
 

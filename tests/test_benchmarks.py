@@ -239,6 +239,35 @@ def test_learning_curve_counts_the_episodes_that_failed_near_and_far_from_the_go
     assert "pc_far_miss" not in summarise([scored[0], older[1]])
 
 
+def test_learning_curve_names_the_starts_that_are_far_misses_again_and_again(tmp_path, capsys):
+    """A far miss is kept by episode index from lerobot-eval's own file, and a start failing at several
+    checkpoints is named; one failing once is not, nor a checkpoint evaluated before indices were kept."""
+    from learning_curve import print_recurring_far_misses, recurring_far_misses
+
+    from lerobot_rdp.pusht.lerobot_runs import cached_eval, far_miss_episodes
+
+    info = {"per_task": [{"metrics": {"max_rewards": [0.0, 0.95, 0.29, 0.3], "successes": [False] * 4}}],
+            "overall": {"avg_max_reward": 0.385, "pc_success": 0.0, "n_episodes": 4}}
+    assert far_miss_episodes(info) == [0, 2]
+    done = tmp_path / "seed1000_ep4"
+    done.mkdir()
+    (done / "eval_info.json").write_text(json.dumps(info))
+    scored = cached_eval(tmp_path / "missing", "keypoints", 1000, 4, done)  # read, not run again
+    assert scored["far_miss_episodes"] == [0, 2]
+
+    def point(step, seed1000, seed2000):
+        return {"step": step, "per_seed": [{"seed": 1000, "far_miss_episodes": seed1000},
+                                           {"seed": 2000, "far_miss_episodes": seed2000}]}
+    points = [point(1, [4, 19], [42]), point(2, [4], [3, 42]), point(3, [4, 36], [])]
+    assert recurring_far_misses(points) == [(1000, 4, 3), (2000, 42, 2)]
+    older = {"step": 4, "per_seed": [{"seed": 1000}, {"seed": 2000}]}
+    print_recurring_far_misses({"RDP": [*points, older], "DP": [point(1, [4], [])]})
+    out = capsys.readouterr().out
+    assert "RDP: far misses on the same start at several of its 3 checkpoints: seed 1000 episode 4 (3x), " \
+           "seed 2000 episode 42 (2x)" in out
+    assert not [line for line in out.splitlines() if line.startswith("DP")]
+
+
 def test_frontier_scores_a_point_from_its_cached_evaluations_with_near_misses(tmp_path):
     """A finished evaluation is read, not run again (the checkpoint here does not exist, so running
     lerobot-eval would fail); the point's scores are the means over seeds, near misses included."""
@@ -262,6 +291,43 @@ def test_frontier_scores_a_point_from_its_cached_evaluations_with_near_misses(tm
     assert got["pc_far_miss"] == pytest.approx(12.5)
     assert got["avg_max_reward"] == pytest.approx((2.65 + 3.22) / 8)
     assert [o["seed"] for o in got["per_seed"]] == [1000, 2000]
+
+
+def test_frontier_without_latency_prints_and_keeps_the_scores_beside_a_full_frontier(tmp_path, capsys,
+                                                                                    monkeypatch):
+    """``--no-latency`` (the same checkpoints on more eval seeds) reports its scores in their own file:
+    a full frontier's ``frontier.json`` in the same folder is left as it was."""
+    import sys
+
+    import frontier  # benchmarks/, on sys.path
+
+    ckpts = {name: tmp_path / name / "pretrained_model" for name in ("rdp", "dp")}
+    for ckpt in ckpts.values():
+        ckpt.mkdir(parents=True)
+        (ckpt / "config.json").write_text("{}")
+    out = tmp_path / "frontier"
+    for policy, label, rewards in (("RDP", "RDP S=1", [1.0, 0.1]), ("DP", "DP DDIM-10", [1.0, 0.95])):
+        pt = {"label": label, "ckpt": ckpts[policy.lower()]}
+        for seed in (3000, 4000):
+            done = frontier.cache_dir(out, pt) / f"seed{seed}_ep2"
+            done.mkdir(parents=True)
+            (done / "eval_info.json").write_text(json.dumps({
+                "per_task": [{"metrics": {"max_rewards": rewards, "successes": [True, False]}}],
+                "overall": {"avg_max_reward": sum(rewards) / 2, "pc_success": 50.0, "n_episodes": 2}}))
+    (out / "frontier.json").write_text('{"kept": true}')
+    monkeypatch.setattr(sys, "argv", [
+        "frontier.py", f"--rdp-checkpoint={ckpts['rdp']}", f"--dp-checkpoint={ckpts['dp']}", "--rdp-steps",
+        "1", "--dp-steps", "10", "--eval-seeds", "3000", "4000", "--episodes", "2", "--no-latency",
+        f"--out-dir={out}"])
+    frontier.main()
+    assert json.loads((out / "frontier.json").read_text()) == {"kept": True}
+    report = json.loads((out / "frontier_scores.json").read_text())
+    assert report["eval_seeds"] == [3000, 4000]
+    by_label = {r["label"]: r for r in report["points"]}
+    assert by_label["RDP S=1"]["pc_far_miss"] == pytest.approx(50.0)
+    assert by_label["DP DDIM-10"]["avg_max_reward"] == pytest.approx(0.975)
+    printed = capsys.readouterr().out
+    assert "RDP S=1" in printed and "DP DDIM-10" in printed and "frontier_scores.json" in printed
 
 
 def test_learning_curve_plots_only_the_included_curves_it_is_asked_for():

@@ -144,7 +144,8 @@ def cached_eval(checkpoint: Path, variant: str, seed: int, episodes: int, eval_d
     saved = json.loads(info.read_text())
     overall = saved["overall"]
     return {"seed": seed, "avg_max_reward": overall["avg_max_reward"], "pc_success": overall["pc_success"],
-            **misses(saved), "n_episodes": overall["n_episodes"]}
+            **misses(saved), "far_miss_episodes": far_miss_episodes(saved),
+            "n_episodes": overall["n_episodes"]}
 
 
 def over_seeds(per_seed: list[dict]) -> dict[str, float]:
@@ -171,10 +172,8 @@ def is_far_miss(max_reward: float) -> bool:
     return max_reward < FAR_MISS_REWARD
 
 
-def misses(eval_info: dict) -> dict[str, float]:
-    """The shares of episodes that failed near the goal and far from it: they tell a policy that gets
-    close but does not finish (success is the bottleneck) from one that sometimes never gets going (the
-    mean reward hides which)."""
+def episode_scores(eval_info: dict) -> tuple[list[float], list[bool]]:
+    """Each episode's best reward and success, in lerobot-eval's episode order."""
     rewards, successes = [], []
     for task in eval_info["per_task"]:
         rewards += task["metrics"]["max_rewards"]
@@ -182,9 +181,23 @@ def misses(eval_info: dict) -> dict[str, float]:
     if not rewards or len(rewards) != len(successes):
         raise ValueError(f"eval_info.json has {len(rewards)} max_rewards and {len(successes)} successes: "
                          f"not a finished lerobot-eval of Push-T")
+    return rewards, successes
+
+
+def misses(eval_info: dict) -> dict[str, float]:
+    """The shares of episodes that failed near the goal and far from it: they tell a policy that gets
+    close but does not finish (success is the bottleneck) from one that sometimes never gets going (the
+    mean reward hides which)."""
+    rewards, successes = episode_scores(eval_info)
     near = sum(is_near_miss(r, ok) for r, ok in zip(rewards, successes, strict=True))
     far = sum(is_far_miss(r) for r in rewards)
     return {"pc_near_miss": 100.0 * near / len(rewards), "pc_far_miss": 100.0 * far / len(rewards)}
+
+
+def far_miss_episodes(eval_info: dict) -> list[int]:
+    """The far misses' episode indices. An eval seed fixes each episode's starting state, so an index
+    that recurs from one checkpoint to the next is a start the policy keeps failing, not bad luck."""
+    return [i for i, r in enumerate(episode_scores(eval_info)[0]) if is_far_miss(r)]
 
 
 def log_records(log: Path) -> list[tuple[datetime, str]]:
