@@ -19,7 +19,10 @@ in `<policy>_calibration.json`), so the learning-rate schedule ends with the bud
 (`--episodes` per seed for each of `--eval-seeds`). Training minutes of a checkpoint come from the
 timestamps of `lerobot-train`'s own log lines. The table also gives `pc_near_miss`, the share of
 episodes that failed with the T almost in place, and `pc_far_miss`, those whose T never got near its
-place, which tell a policy that gets close from one that sometimes never gets going.
+place, which tell a policy that gets close from one that sometimes never gets going. The JSON keeps
+each far miss's episode index, and a start that is a far miss at several checkpoints of a curve is
+named below the table: an eval seed fixes each episode's start, so a few starts failing again and
+again are hard starts, not bad luck.
 
 It resumes: run the same command again after a stop and a policy whose training did not finish goes on
 from its last checkpoint (`--resume=true`); evaluations already made are reused. A `--steps` run at a
@@ -321,14 +324,16 @@ def recurring_far_misses(points: list[dict]) -> list[tuple[int, int, int]]:
                   key=lambda t: (-t[2], t[0], t[1]))
 
 
-def print_recurring_far_misses(curves: dict[str, list[dict]]) -> None:
+def print_recurring_far_misses(curves: dict[str, list[dict]], most: int = 8) -> None:
     for label, points in curves.items():
         recorded = [pt for pt in points
                     if pt.get("per_seed") and all("far_miss_episodes" in o for o in pt["per_seed"])]
         if recurring := recurring_far_misses(recorded):
-            starts = ", ".join(f"seed {seed} episode {episode} ({n}x)" for seed, episode, n in recurring)
+            starts = ", ".join(f"seed {seed} episode {episode} ({n}x)"
+                               for seed, episode, n in recurring[:most])
+            more = f" and {len(recurring) - most} more" if len(recurring) > most else ""
             print(f"{label}: far misses on the same start at several of its {len(recorded)} checkpoints: "
-                  f"{starts}")
+                  f"{starts}{more}")
 
 
 def included_curves(path: Path, variant: str, episodes: int, seeds: list[int]) -> dict[str, list[dict]]:

@@ -33,6 +33,7 @@ from lerobot_rdp.pusht.lerobot_runs import (
     import_pusht_once,
     last_train_config,
     measure_seconds_per_step,
+    misses,
     over_seeds,
     resume_command,
     run,
@@ -142,15 +143,18 @@ def train_on(train_dir: Path, steps: int, seconds_taken: float, seconds_left: fl
 
 
 def evaluate(checkpoint: Path, eval_root: Path, seeds: list[int], episodes: int) -> dict:
-    """lerobot-eval on each seed; the scores' mean and the per-seed ones."""
+    """lerobot-eval on each seed; the scores' mean and the per-seed ones, and the shares of near and far
+    misses, which say whether the failures came close (see ``lerobot_runs.misses``)."""
     per_seed = []
     for seed in seeds:
         out = eval_root / f"seed{seed}"
         run(eval_command(checkpoint, "keypoints", seed, episodes, out), env=demo_env())
-        per_seed.append(json.loads((out / "eval_info.json").read_text())["overall"])
+        saved = json.loads((out / "eval_info.json").read_text())
+        per_seed.append(saved["overall"] | misses(saved))
     mean = over_seeds(per_seed)
     return {"n_episodes": sum(o["n_episodes"] for o in per_seed),
             "avg_max_reward": round(mean["avg_max_reward"], 3), "pc_success": round(mean["pc_success"], 1),
+            "pc_near_miss": round(mean["pc_near_miss"], 1), "pc_far_miss": round(mean["pc_far_miss"], 1),
             "per_seed": {s: (round(o["avg_max_reward"], 3), round(o["pc_success"], 1)) for s,
                          o in zip(seeds, per_seed, strict=True)}}
 

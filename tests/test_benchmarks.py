@@ -266,6 +266,8 @@ def test_learning_curve_names_the_starts_that_are_far_misses_again_and_again(tmp
     assert "RDP: far misses on the same start at several of its 3 checkpoints: seed 1000 episode 4 (3x), " \
            "seed 2000 episode 42 (2x)" in out
     assert not [line for line in out.splitlines() if line.startswith("DP")]
+    print_recurring_far_misses({"RDP": points}, most=1)
+    assert capsys.readouterr().out.rstrip().endswith("seed 1000 episode 4 (3x) and 1 more")
 
 
 def test_frontier_scores_a_point_from_its_cached_evaluations_with_near_misses(tmp_path):

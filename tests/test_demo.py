@@ -1,5 +1,6 @@
 """``make demo``'s use of its budget: the pace measured before the run sizes it, and a run that went faster
-than that goes on from its checkpoint for the minutes left, where its rate is constant."""
+than that goes on from its checkpoint for the minutes left, where its rate is constant. Its scores carry
+the shares of near and far misses."""
 
 from __future__ import annotations
 
@@ -56,3 +57,23 @@ def test_a_constant_rate_demo_run_trains_on_and_a_decaying_one_does_not(keypoint
     cosine = _finished_run(keypoint_dataset, tmp_path, "cosine")
     assert demo.train_on(cosine, 2, seconds_taken=1.0, seconds_left=600.0, cap=4) == 2
     assert sorted(p.name for p in (cosine / "checkpoints").iterdir()) == ["000002", "last"]
+
+
+@pytest.mark.slow
+def test_the_demo_scores_a_checkpoint_with_lerobot_eval_near_and_far_misses_included(keypoint_dataset,
+                                                                                     tmp_path, monkeypatch):
+    """The summary's miss shares are those of lerobot-eval's own episodes, pooled over the seeds."""
+    from lerobot_rdp.pusht.lerobot_runs import misses
+
+    monkeypatch.chdir(tmp_path)
+    demo = demo_module()
+    run_dir = _finished_run(keypoint_dataset, tmp_path, "constant")
+    checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
+    got = demo.evaluate(checkpoint, tmp_path / "eval", [1000, 2000], 2)
+    infos = [json.loads((tmp_path / "eval" / f"seed{seed}" / "eval_info.json").read_text())
+             for seed in (1000, 2000)]
+    assert got["n_episodes"] == 4 and set(got["per_seed"]) == {1000, 2000}
+    pooled = misses({"per_task": [task for info in infos for task in info["per_task"]]})
+    assert got["pc_near_miss"] == pytest.approx(pooled["pc_near_miss"])
+    assert got["pc_far_miss"] == pytest.approx(pooled["pc_far_miss"])
+    assert got["pc_success"] + got["pc_near_miss"] + got["pc_far_miss"] <= 100.0
