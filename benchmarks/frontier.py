@@ -15,8 +15,9 @@ that makes them, as a robot feels them, so DP's p99 is its replanning time and i
 Evaluations are cached under ``--out-dir`` per checkpoint and setting. Writes ``frontier.json`` and
 ``frontier.png`` (score against p99 latency, log x); with ``--no-latency``, the scores alone in
 ``frontier_scores.json``, such as the same checkpoints on more eval seeds
-(``--rdp-steps 1 --dp-steps 10 --eval-seeds 3000 4000 --no-latency``). Run nothing else heavy beside
-the latency part.
+(``--rdp-steps 1 --dp-steps 10 --eval-seeds 3000 4000 --no-latency``). ``--rdp-init-steps`` adds RDP
+at other K_init (the init phase that makes the first window after ``reset()``). Run nothing else heavy
+beside the latency part.
 """
 
 from __future__ import annotations
@@ -39,8 +40,12 @@ REPO = Path(__file__).resolve().parents[1]
 
 def points(args: argparse.Namespace) -> list[dict]:
     """Every (policy, setting) to measure, with the lerobot-eval overrides that select it."""
-    pts = [{"policy": "RDP", "label": f"RDP S={s}", "ckpt": args.rdp_checkpoint, "steps": s,
-            "overrides": [f"--policy.num_inference_steps={s}"]} for s in args.rdp_steps]
+    inits = getattr(args, "rdp_init_steps", None) or [None]  # None: the checkpoint's own K_init
+    pts = [{"policy": "RDP", "label": f"RDP S={s}" + (f" K_init={k}" if k else ""),
+            "ckpt": args.rdp_checkpoint, "steps": s,
+            "overrides": [f"--policy.num_inference_steps={s}",
+                          *([f"--policy.num_init_steps={k}"] if k else [])]}
+           for s in args.rdp_steps for k in inits]
     pts += [{"policy": "DP", "label": f"DP DDIM-{k}", "ckpt": args.dp_checkpoint, "steps": k,
              "overrides": ["--policy.noise_scheduler_type=DDIM", f"--policy.num_inference_steps={k}"]}
             for k in args.dp_steps]
@@ -77,11 +82,12 @@ def print_scores(report: dict, path: Path) -> None:
     for policy, trained in report["training"].items():
         print(f"{policy} checkpoint: step {trained['step']} of {trained['planned_steps']}, "
               f"lr {trained['lr']}")
-    print(f"{'point':<14} {'avg_max_reward':>15} {'pc_success':>11} {'pc_near_miss':>13} {'pc_far_miss':>12} "
-          f"{'reward / success per seed':>30}")
+    width = max(14, *(len(r["label"]) for r in report["points"]))
+    print(f"{'point':<{width}} {'avg_max_reward':>15} {'pc_success':>11} {'pc_near_miss':>13} "
+          f"{'pc_far_miss':>12} {'reward / success per seed':>30}")
     for r in report["points"]:
         per_seed = ", ".join(f"{o['avg_max_reward']:.3f} / {o['pc_success']:.0f} %" for o in r["per_seed"])
-        print(f"{r['label']:<14} {r['avg_max_reward']:>15.3f} {r['pc_success']:>10.1f}% "
+        print(f"{r['label']:<{width}} {r['avg_max_reward']:>15.3f} {r['pc_success']:>10.1f}% "
               f"{r['pc_near_miss']:>12.1f}% {r['pc_far_miss']:>11.1f}% {per_seed:>30}")
     print(MISS_LEGEND)
     print(f"wrote {path}")
@@ -158,6 +164,9 @@ def main() -> None:
     p.add_argument("--rdp-checkpoint", type=Path, required=True)
     p.add_argument("--dp-checkpoint", type=Path, required=True)
     p.add_argument("--rdp-steps", type=int, nargs="+", default=[1, 2, 4])
+    p.add_argument("--rdp-init-steps", type=int, nargs="+", metavar="K",
+                   help="RDP at each of these K_init too (the init phase after reset(), which sets the "
+                        "first window); left out, the checkpoint's own")
     p.add_argument("--dp-steps", type=int, nargs="+", default=[1, 2, 4, 10])
     p.add_argument("--ddpm", action="store_true", help="also DP with DDPM-100, as Chi et al. trained it")
     p.add_argument("--episodes", type=int, default=50)

@@ -460,6 +460,13 @@ def test_frontier_loads_each_point_with_its_inference_setting(tmp_path):
             assert policy.diffusion.num_inference_steps == pt["steps"]
         else:
             assert len(policy.model.scheduler.rolling_steps) == pt["steps"]
+    args.rdp_init_steps = [4, 32]
+    rdp = [pt for pt in points(args) if pt["policy"] == "RDP"]
+    assert [pt["label"] for pt in rdp] == ["RDP S=1 K_init=4", "RDP S=1 K_init=32", "RDP S=4 K_init=4",
+                                           "RDP S=4 K_init=32"]
+    policy = load_with(rdp[1])
+    assert (policy.config.num_inference_steps, policy.config.num_init_steps) == (1, 32)
+    assert policy.model.scheduler.num_init_steps == 32
 
 
 def test_frontier_records_how_long_each_checkpoint_trained(tmp_path):
