@@ -191,7 +191,7 @@ def main() -> None:
     for row in rows:
         t = times[row["label"]]
         row.update(p50_ms=float(np.median(t)), p99_ms=float(np.percentile(t, 99)), max_ms=float(t.max()))
-    rdp1 = next((r for r in rows if r["label"] == "RDP S=1"), None)
+    rdp1 = next((r for r in rows if r["policy"] == "RDP" and r["steps"] == 1), None)  # its first K_init
     dominating = [r["label"] for r in rows if rdp1 and r["policy"] == "DP" and r["p99_ms"] < rdp1["p99_ms"]
                   and r["avg_max_reward"] > rdp1["avg_max_reward"] and r["pc_success"] > rdp1["pc_success"]]
     report = {"date": datetime.now().strftime("%Y-%m-%d"), "machine": machine_info(args.threads),
