@@ -75,13 +75,17 @@ def scores_report(args: argparse.Namespace, rows: list[dict]) -> dict:
             "points": rows}
 
 
+def print_training(report: dict) -> None:
+    for policy, trained in report["training"].items():
+        print(f"{policy} checkpoint: step {trained['step']} of {trained['planned_steps']}, "
+              f"lr {trained['lr']}")
+
+
 def print_scores(report: dict, path: Path) -> None:
     """``--no-latency``: the points' scores alone, in their own file, so a full frontier's is kept."""
     path.write_text(json.dumps(report, indent=2))
     print(f"\nPush-T keypoints, {report['episodes']} episodes x seeds {report['eval_seeds']}; no latency")
-    for policy, trained in report["training"].items():
-        print(f"{policy} checkpoint: step {trained['step']} of {trained['planned_steps']}, "
-              f"lr {trained['lr']}")
+    print_training(report)
     width = max(14, *(len(r["label"]) for r in report["points"]))
     print(f"{'point':<{width}} {'avg_max_reward':>15} {'pc_success':>11} {'pc_near_miss':>13} "
           f"{'pc_far_miss':>12} {'reward / success per seed':>30}")
@@ -194,11 +198,8 @@ def main() -> None:
     rdp1 = next((r for r in rows if r["policy"] == "RDP" and r["steps"] == 1), None)  # its first K_init
     dominating = [r["label"] for r in rows if rdp1 and r["policy"] == "DP" and r["p99_ms"] < rdp1["p99_ms"]
                   and r["avg_max_reward"] > rdp1["avg_max_reward"] and r["pc_success"] > rdp1["pc_success"]]
-    report = {"date": datetime.now().strftime("%Y-%m-%d"), "machine": machine_info(args.threads),
-              "platform": platform.machine(), "episodes": args.episodes, "eval_seeds": args.eval_seeds,
-              "rdp_checkpoint": str(args.rdp_checkpoint), "dp_checkpoint": str(args.dp_checkpoint),
-              "training": {"RDP": training_of(args.rdp_checkpoint), "DP": training_of(args.dp_checkpoint)},
-              "calls": args.calls, "points": rows, "dp_points_better_and_faster_than_rdp_s1": dominating}
+    report = scores_report(args, rows) | {"machine": machine_info(args.threads), "calls": args.calls,
+                                          "dp_points_better_and_faster_than_rdp_s1": dominating}
     (args.out_dir / "frontier.json").write_text(json.dumps(report, indent=2))
     plot(report, args.out_dir / "frontier.png")
 
@@ -207,9 +208,7 @@ def main() -> None:
           f"batch 1, {args.threads} threads, {args.calls} calls each")
     print(f"{'point':<14} {'avg_max_reward':>15} {'pc_success':>11} {'pc_near_miss':>13} {'pc_far_miss':>12} "
           f"{'p50 ms':>9} {'p99 ms':>9} {'p99 / RDP S=1':>14}")
-    for policy, trained in report["training"].items():
-        print(f"{policy} checkpoint: step {trained['step']} of {trained['planned_steps']}, "
-              f"lr {trained['lr']}")
+    print_training(report)
     for r in rows:
         ratio = r["p99_ms"] / rdp1["p99_ms"] if rdp1 else float("nan")
         print(f"{r['label']:<14} {r['avg_max_reward']:>15.3f} {r['pc_success']:>10.1f}% "
