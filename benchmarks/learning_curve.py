@@ -147,6 +147,10 @@ def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Name
     return seconds
 
 
+#: The import of the demonstrations with their reflections: its directory name ends so.
+MIRRORED_SUFFIX = "_mirrored"
+
+
 def common_train_args(args: argparse.Namespace, data: Path) -> list[str]:
     return [f"--dataset.repo_id=local/pusht_{args.variant}", f"--dataset.root={data}", f"--seed={args.seed}",
             f"--batch_size={args.batch_size}", f"--num_workers={args.num_workers}", "--wandb.enable=false",
@@ -414,6 +418,8 @@ def run_settings(run_dir: Path, plan: dict, variant: str) -> str:
              f"{threads or 'default'} thread{'s' * (threads != 1)}"]
     if cfg.get("seed", DEFAULT_SEED) != DEFAULT_SEED:  # two runs that differ only in seed stay two curves
         parts.append(f"training seed {cfg['seed']}")
+    if str((cfg.get("dataset") or {}).get("root") or "").endswith(MIRRORED_SUFFIX):
+        parts.append("mirrored demos")
     sched = cfg.get("scheduler") or {}
     kind = sched.get("type", "cosine_annealing_with_warmup")
     # The cosine with warm-up (RDP's default, and DP's diffusers preset) goes unnamed; any other is named.
@@ -513,6 +519,9 @@ def main() -> None:
     p.add_argument("--include-label", action="append", default=[], metavar="TEXT",
                    help="of the --include files, plot only the curves whose label starts with TEXT "
                         "(repeatable), e.g. --include-label 'DP ('")
+    p.add_argument("--mirror", action="store_true",
+                   help="train on the demonstrations and their reflections across the goal T's axis "
+                        "(keypoints; the import's --mirror=true)")
     p.add_argument("--out-dir", type=Path, default=None)
     p.add_argument("--zarr",
                    default=str(REPO.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr"))
@@ -524,14 +533,17 @@ def main() -> None:
                 "constant rate")
     if not 0 <= args.anneal_steps < (args.steps or 1):
         p.error(f"--anneal-steps {args.anneal_steps} must be >= 0 and below --steps")
+    if args.mirror and args.variant != "keypoints":
+        p.error("--mirror reflects keypoints only")
     if not 0 < args.calibration_steps[0] < args.calibration_steps[1]:
         p.error(f"--calibration-steps {args.calibration_steps}: FIRST must be positive and below LAST")
 
     out = args.out_dir or REPO / "outputs" / "learning_curve" / args.variant
     out.mkdir(parents=True, exist_ok=True)
     if not args.no_train:
-        data = import_pusht_once(args.zarr, REPO / "outputs" / "data" / f"pusht_{args.variant}", args.variant,
-                                 REPO / "outputs" / "data" / f"import_{args.variant}.log")
+        data_name = f"pusht_{args.variant}{MIRRORED_SUFFIX * args.mirror}"
+        data = import_pusht_once(args.zarr, REPO / "outputs" / "data" / data_name, args.variant,
+                                 REPO / "outputs" / "data" / f"import_{data_name}.log", mirror=args.mirror)
         for name in args.policies:
             train(name, data, args, out)
     # each policy's own plan: a run resumed or planned by --steps may differ from this command's budget

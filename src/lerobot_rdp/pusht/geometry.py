@@ -64,3 +64,25 @@ class PushTGeometry:
         """The 16 values of gym-pusht's ``environment_state`` for this block pose (float64)."""
         _, shapes = make_block(block_pose)
         return PushTEnv.get_keypoints(shapes).flatten()
+
+
+def mirror_xy(points: np.ndarray) -> np.ndarray:
+    """Reflect workspace points (..., 2) across the goal T's axis, the line x + y = 512.
+
+    Why this line: the goal T (at (256, 256), angle pi/4) is symmetric about it, and so is the square
+    workspace, so the reflection of a demonstration is another demonstration of the same task.
+    """
+    p = np.asarray(points)
+    return np.stack([512.0 - p[..., 1], 512.0 - p[..., 0]], axis=-1).astype(p.dtype, copy=False)
+
+
+def mirror_state(state: np.ndarray) -> np.ndarray:
+    """Reflect zarr states (..., 5) = agent x, y, block x, y, angle across the goal T's axis.
+
+    The block's origin lies on its own axis of symmetry, so it reflects like a point; its angle
+    becomes pi/2 - angle (a reflection across a line at 3 pi / 4, composed with the T's own mirror
+    symmetry), which keeps the goal's pi/4 fixed.
+    """
+    s = np.asarray(state)
+    angle = (np.pi / 2 - s[..., 4:5]).astype(s.dtype, copy=False)
+    return np.concatenate([mirror_xy(s[..., 0:2]), mirror_xy(s[..., 2:4]), angle], axis=-1)

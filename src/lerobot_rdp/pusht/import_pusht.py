@@ -7,6 +7,7 @@ writer, so ``lerobot-train --dataset.repo_id=... --dataset.root=OUT`` can use it
 Usage::
 
     lerobot-rdp-import-pusht --zarr=PATH --root=OUT --variant=keypoints [--episodes=3] [--overwrite=true]
+        [--mirror=true]
 
 Reward convention (matches the Hub's ``lerobot/pusht`` bit for bit): ``next.reward[i]`` and
 ``next.success[i]`` are those of the state *after* action i, i.e. of frame i+1 of the episode;
@@ -28,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from lerobot_rdp.pusht.features import FPS, TASK, VARIANTS, build_features
-from lerobot_rdp.pusht.geometry import PushTGeometry
+from lerobot_rdp.pusht.geometry import PushTGeometry, mirror_state, mirror_xy
 from lerobot_rdp.pusht.source import PushTZarr, load_pusht_zarr
 
 
@@ -50,6 +51,9 @@ class ImportPushTConfig:
     overwrite: bool = False
     # image variant only: store observation.image as video (AV1) instead of PNG frames.
     video: bool = False
+    # keypoints variant only: after the chosen episodes, write each again reflected across the goal
+    # T's axis (the line x + y = 512), which doubles the demonstrations; see geometry.mirror_state.
+    mirror: bool = False
 
 
 def parse_episodes(spec: str | None, num_episodes: int) -> list[int]:
@@ -79,10 +83,17 @@ def parse_episodes(spec: str | None, num_episodes: int) -> list[int]:
     return values
 
 
-def episode_frames(src: PushTZarr, ep: int, variant: str, geom: PushTGeometry) -> list[dict]:
-    """All frames of one episode as ``add_frame`` dicts (reward convention: see module docstring)."""
+def episode_frames(src: PushTZarr, ep: int, variant: str, geom: PushTGeometry,
+                   mirrored: bool = False) -> list[dict]:
+    """All frames of one episode as ``add_frame`` dicts (reward convention: see module docstring);
+    ``mirrored``: the episode reflected across the goal T's axis (keypoints only)."""
     start, end = src.episode_range(ep)
     state = src.state[start:end]
+    actions = src.action[start:end]
+    if mirrored:
+        if variant != "keypoints":
+            raise ValueError("--mirror=true only applies to --variant=keypoints.")
+        state, actions = mirror_state(state), mirror_xy(actions)
     n = end - start
     coverage = np.array([geom.coverage(s[2:5]) for s in state])
     nxt = np.minimum(np.arange(n) + 1, n - 1)  # the state after action i; the last frame repeats
@@ -98,7 +109,7 @@ def episode_frames(src: PushTZarr, ep: int, variant: str, geom: PushTGeometry) -
         reward, success = geom.reward_and_success(coverage[nxt[i]])
         frame = {
             "observation.state": state[i, :2].copy(),
-            "action": src.action[start + i].copy(),
+            "action": actions[i].copy(),
             "next.reward": np.array([reward], dtype=np.float32),
             "next.done": np.array([i == n - 1], dtype=bool),
             "next.success": np.array([success], dtype=bool),
@@ -133,6 +144,8 @@ def import_pusht(cfg: ImportPushTConfig) -> Path:
         raise ValueError("Both --zarr=PATH (the Push-T zarr) and --root=OUT (output directory) are required.")
     if cfg.video and cfg.variant != "image":
         raise ValueError("--video=true only applies to --variant=image (keypoints have no images).")
+    if cfg.mirror and cfg.variant != "keypoints":
+        raise ValueError("--mirror=true only applies to --variant=keypoints (images are not reflected).")
     root = Path(cfg.root).expanduser().resolve()
     if _looks_like_dataset(root) and not cfg.overwrite:
         raise FileExistsError(
@@ -162,8 +175,9 @@ def import_pusht(cfg: ImportPushTConfig) -> Path:
             video_backend=None if cfg.video else "pyav",
             image_writer_threads=4 if cfg.variant == "image" else 0,
         )
-        for ep in tqdm(episodes, desc=f"pusht {cfg.variant}", unit="episode"):
-            for frame in episode_frames(src, ep, cfg.variant, geom):
+        todo = [(ep, False) for ep in episodes] + [(ep, True) for ep in episodes if cfg.mirror]
+        for ep, mirrored in tqdm(todo, desc=f"pusht {cfg.variant}", unit="episode"):
+            for frame in episode_frames(src, ep, cfg.variant, geom, mirrored):
                 ds.add_frame(frame)
             ds.save_episode()
         ds.finalize()

@@ -53,11 +53,13 @@ def run(args: list, log: Path | None = None, env: dict[str, str] | None = None) 
         subprocess.run(args, check=True, env=env or run_env(), stdout=f, stderr=subprocess.STDOUT)
 
 
-def import_pusht_once(zarr: str | Path, root: Path, variant: str, log: Path | None = None) -> Path:
-    """The Push-T zarr imported as a LeRobot dataset at ``root`` (done once; a finished import is kept)."""
+def import_pusht_once(zarr: str | Path, root: Path, variant: str, log: Path | None = None,
+                      mirror: bool = False) -> Path:
+    """The Push-T zarr imported as a LeRobot dataset at ``root`` (done once; a finished import is kept);
+    ``mirror``: with each episode's reflection too (``--mirror=true``)."""
     if not (root / "meta" / "info.json").exists():
-        run([BIN / "lerobot-rdp-import-pusht", f"--zarr={zarr}", f"--root={root}", f"--variant={variant}"],
-            log)
+        run([BIN / "lerobot-rdp-import-pusht", f"--zarr={zarr}", f"--root={root}", f"--variant={variant}",
+             *(["--mirror=true"] if mirror else [])], log)
     return root
 
 
