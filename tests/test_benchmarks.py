@@ -380,6 +380,9 @@ def test_learning_curve_label_names_what_a_run_changed_in_the_recipe(tmp_path):
     assert "seed" not in run_settings(tmp_path, {"train_threads": 1}, "keypoints")  # the default seed
     saved.write_text(json.dumps({**shipped, "seed": 2000}))
     assert "training seed 2000" in run_settings(tmp_path, {"train_threads": 1}, "keypoints")
+    assert "mirrored" not in run_settings(tmp_path, {"train_threads": 1}, "keypoints")
+    saved.write_text(json.dumps({**shipped, "dataset": {"root": "outputs/data/pusht_keypoints_mirrored"}}))
+    assert "mirrored demos" in run_settings(tmp_path, {"train_threads": 1}, "keypoints")
 
 
 def test_learning_curve_label_names_a_setting_a_branch_changed(tmp_path):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from lerobot_rdp.pusht import import_pusht as imp
-from lerobot_rdp.pusht.geometry import GOAL_POSE, PushTGeometry
+from lerobot_rdp.pusht.geometry import GOAL_POSE, PushTGeometry, mirror_state, mirror_xy
 
 N_EPISODES = 3  # enough to cross episode boundaries, small enough to stay fast
 
@@ -197,6 +197,55 @@ def test_goal_pose_is_full_coverage():
     assert cov == pytest.approx(1.0)
     assert geom.reward_and_success(cov) == (1.0, True)
     assert geom.reward_and_success(0.5) == (pytest.approx(0.5 / 0.95), False)
+
+
+def test_mirror_keeps_the_goal_and_every_reward(zarr_state):
+    """The reflection across x + y = 512 maps the goal T onto itself, so a reflected pose covers the
+    goal exactly as much as the pose it came from; reflecting twice gives the pose back."""
+    np.testing.assert_allclose(mirror_state(np.r_[0.0, 0.0, GOAL_POSE])[2:], GOAL_POSE, atol=1e-12)
+    geom = PushTGeometry()
+    for s in zarr_state[::997]:
+        s = s.astype(np.float64)
+        assert geom.coverage(mirror_state(s)[2:]) == pytest.approx(geom.coverage(s[2:]), abs=1e-9)
+        np.testing.assert_allclose(mirror_state(mirror_state(s)), s, atol=1e-9)
+    assert mirror_xy(np.zeros((3, 2), np.float32)).dtype == np.float32  # the dataset's dtype is kept
+
+
+def test_mirrored_episodes_are_what_gym_pusht_does_with_mirrored_actions(zarr_path, zarr_state, tmp_path):
+    """``--mirror=true`` appends each episode reflected. Replayed in gym-pusht from its reflected start
+    with its reflected actions, the env's own observations are the dataset's: the reflection is a
+    symmetry of the task's physics, not just of its numbers."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "mirrored"
+    assert _import(zarr_path, root, "keypoints", "2", "--mirror=true") == 0
+    ds = LeRobotDataset("local/pusht_keypoints", root=root)
+    assert ds.num_episodes == 4
+    episode = _column(ds, "episode_index")[:, 0]
+    env_state = _column(ds, "observation.environment_state")
+    agent = _column(ds, "observation.state")
+    action = _column(ds, "action")
+    reward = _column(ds, "next.reward")[:, 0]
+    for ep in (0, 1):
+        orig, refl = np.flatnonzero(episode == ep), np.flatnonzero(episode == ep + 2)
+        assert len(orig) == len(refl)
+        np.testing.assert_allclose(reward[refl], reward[orig], atol=REWARD_ATOL, rtol=0)
+        np.testing.assert_allclose(action[refl], mirror_xy(action[orig]), atol=KEYPOINT_ATOL, rtol=0)
+        start = mirror_state(zarr_state[orig[0]].astype(np.float64))
+        env = _env_with_block(start[2:], start[:2])
+        env.space.step(env.dt)  # as PushTEnv._set_state does: contacts settle before the first step
+        for k, i in enumerate(refl[:-1]):
+            obs = env.get_obs()
+            np.testing.assert_allclose(obs["environment_state"], env_state[i], atol=1e-2, rtol=0,
+                                       err_msg=f"episode {ep + 2}, frame {k}")
+            np.testing.assert_allclose(obs["agent_pos"], agent[i], atol=1e-2, rtol=0)
+            env.step(action[i].astype(np.float64))
+
+
+def test_mirror_needs_keypoints(tmp_path, zarr_path):
+    with pytest.raises(ValueError, match="--mirror=true only applies to --variant=keypoints"):
+        imp.import_pusht(_cfg(zarr_path, tmp_path / "out", variant="image", mirror=True))
+    assert not (tmp_path / "out").exists()
 
 
 def test_parse_episodes():
