@@ -151,6 +151,24 @@ def calibrate(name: str, policy_args: list[str], data: Path, args: argparse.Name
 MIRRORED_SUFFIX = "_mirrored"
 
 
+def trained_on_mirrored(run_dir: Path) -> bool | None:
+    """Whether a run's last checkpoint was trained on the mirrored import (None: no checkpoint yet)."""
+    config = last_train_config(run_dir)
+    if not config.exists():
+        return None
+    root = (json.loads(config.read_text()).get("dataset") or {}).get("root") or ""
+    return str(root).endswith(MIRRORED_SUFFIX)
+
+
+def check_same_data(run_dir: Path, mirror: bool) -> None:
+    """A run goes on from its checkpoint with the data it started on: refuse a ``--mirror`` that differs,
+    which would otherwise be ignored without a word."""
+    ran = trained_on_mirrored(run_dir)
+    if ran is not None and ran != mirror:
+        had = "with" if ran else "without"
+        raise SystemExit(f"{run_dir} was trained {had} --mirror: pass the same, or another --out-dir")
+
+
 def common_train_args(args: argparse.Namespace, data: Path) -> list[str]:
     return [f"--dataset.repo_id=local/pusht_{args.variant}", f"--dataset.root={data}", f"--seed={args.seed}",
             f"--batch_size={args.batch_size}", f"--num_workers={args.num_workers}", "--wandb.enable=false",
@@ -194,6 +212,7 @@ def branch(name: str, ckpt: Path, args: argparse.Namespace, out: Path) -> dict:
                          f"its checkpoint spacing {save_freq}")
     if (scheduler := schedule_of(config)) not in CONSTANT_SCHEDULES:
         raise SystemExit(f"--branch-from {ckpt}: its schedule {scheduler!r} was set by its own budget")
+    check_same_data(src_run, args.mirror)
     src_plan = read_plan(src_out, src_run.name)
     minutes = {k: v for k, v in checkpoint_minutes(src_out, src_run.name).items() if k <= step}
     if step not in minutes:
@@ -244,6 +263,7 @@ def train(name: str, data: Path, args: argparse.Namespace, out: Path) -> None:
     split_args, env = thread_split(name, args)
     policy_args = POLICIES[name][0](args.variant) + split_args + (args.rdp_arg if name == "rdp" else [])
     run_dir = out / name
+    check_same_data(run_dir, args.mirror)
     if plan := read_plan(out, name):
         asked = {"steps": args.steps} if args.steps else {"minutes": args.minutes}
         if args.steps and plan.get("steps") != args.steps and not plan.get("minutes"):
@@ -418,7 +438,7 @@ def run_settings(run_dir: Path, plan: dict, variant: str) -> str:
              f"{threads or 'default'} thread{'s' * (threads != 1)}"]
     if cfg.get("seed", DEFAULT_SEED) != DEFAULT_SEED:  # two runs that differ only in seed stay two curves
         parts.append(f"training seed {cfg['seed']}")
-    if str((cfg.get("dataset") or {}).get("root") or "").endswith(MIRRORED_SUFFIX):
+    if trained_on_mirrored(run_dir):
         parts.append("mirrored demos")
     sched = cfg.get("scheduler") or {}
     kind = sched.get("type", "cosine_annealing_with_warmup")

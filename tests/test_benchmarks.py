@@ -173,7 +173,11 @@ def test_learning_curve_branches_a_new_run_from_another_runs_checkpoint(tmp_path
     source = _finished_run(tmp_path / "a", "constant_with_warmup")
     before = sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "a").rglob("*"))
     out = tmp_path / "b"
-    args = argparse.Namespace(steps=30, checkpoints=3, anneal_steps=10, rdp_arg=["--policy.ema_power=0.7"])
+    args = argparse.Namespace(steps=30, checkpoints=3, anneal_steps=10, rdp_arg=["--policy.ema_power=0.7"],
+                              mirror=False)
+    with pytest.raises(SystemExit, match="trained without --mirror"):  # the source's data, not other
+        branch("rdp", source / "checkpoints" / "000020", argparse.Namespace(**{**vars(args), "mirror": True}),
+               tmp_path / "m")
     plan = branch("rdp", source / "checkpoints" / "000020", args, out)
     assert plan == {"steps": 30, "save_freq": 10, "train_threads": 1, "minutes": None, "anneal_steps": 10,
                     "branched_from": str((source / "checkpoints" / "000020").resolve()),
@@ -189,7 +193,7 @@ def test_learning_curve_branches_a_new_run_from_another_runs_checkpoint(tmp_path
     assert sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "a").rglob("*")) == before
     with pytest.raises(SystemExit, match="multiple of its checkpoint spacing"):
         branch("rdp", source / "checkpoints" / "000020", argparse.Namespace(
-            steps=30, checkpoints=2, anneal_steps=10, rdp_arg=[]), tmp_path / "c")
+            steps=30, checkpoints=2, anneal_steps=10, rdp_arg=[], mirror=False), tmp_path / "c")
     cosine = _finished_run(tmp_path / "d", "cosine_annealing_with_warmup")
     with pytest.raises(SystemExit, match="set by its own budget"):
         branch("rdp", cosine / "checkpoints" / "000020", args, tmp_path / "e")
@@ -383,6 +387,23 @@ def test_learning_curve_label_names_what_a_run_changed_in_the_recipe(tmp_path):
     assert "mirrored" not in run_settings(tmp_path, {"train_threads": 1}, "keypoints")
     saved.write_text(json.dumps({**shipped, "dataset": {"root": "outputs/data/pusht_keypoints_mirrored"}}))
     assert "mirrored demos" in run_settings(tmp_path, {"train_threads": 1}, "keypoints")
+
+
+def test_learning_curve_refuses_to_go_on_with_other_data(tmp_path):
+    """``--mirror`` on a run started without it (or the reverse) stops with a reason: a resumed run
+    reads its data from its checkpoint, so the flag would otherwise be ignored without a word."""
+    from learning_curve import check_same_data, last_train_config
+
+    check_same_data(tmp_path / "rdp", mirror=True)  # nothing trained yet: either is fine
+    saved = last_train_config(tmp_path / "rdp")
+    saved.parent.mkdir(parents=True)
+    saved.write_text(json.dumps({"dataset": {"root": "/x/outputs/data/pusht_keypoints"}}))
+    check_same_data(tmp_path / "rdp", mirror=False)
+    with pytest.raises(SystemExit, match="trained without --mirror"):
+        check_same_data(tmp_path / "rdp", mirror=True)
+    saved.write_text(json.dumps({"dataset": {"root": "/x/outputs/data/pusht_keypoints_mirrored"}}))
+    with pytest.raises(SystemExit, match="trained with --mirror"):
+        check_same_data(tmp_path / "rdp", mirror=False)
 
 
 def test_learning_curve_label_names_a_setting_a_branch_changed(tmp_path):
