@@ -7,6 +7,7 @@
         --calibration-steps 10 50
     python benchmarks/learning_curve.py --raw-weights   # also score RDP's last checkpoint without EMA
     python benchmarks/learning_curve.py --policies rdp --rdp-arg=--policy.num_noise_draws=4
+    python benchmarks/learning_curve.py --policies rdp --mirror   # the demos and their mirror images
     python benchmarks/learning_curve.py --no-train --include outputs/learning_curve/other/learning_curve.json
     python benchmarks/learning_curve.py --no-train --include other.json --include-label "DP ("   # its DP only
     python benchmarks/learning_curve.py --policies rdp --steps 24921 --checkpoints 3 --anneal-steps 8307 \
