@@ -70,7 +70,8 @@ def mirror_xy(points: np.ndarray) -> np.ndarray:
     """Reflect workspace points (..., 2) across the goal T's axis, the line x + y = 512.
 
     Why this line: the goal T (at (256, 256), angle pi/4) is symmetric about it, and so is the square
-    workspace, so the reflection of a demonstration is another demonstration of the same task.
+    workspace (its walls, at 5 and 506, to within a pixel), so the reflection of a demonstration is
+    another demonstration of the same task.
     """
     p = np.asarray(points)
     return np.stack([512.0 - p[..., 1], 512.0 - p[..., 0]], axis=-1).astype(p.dtype, copy=False)
