@@ -81,12 +81,17 @@ def print_training(report: dict) -> None:
               f"lr {trained['lr']}")
 
 
+def label_width(rows: list[dict]) -> int:
+    """The point column's width: a K_init label (``RDP S=1 K_init=32``) is longer than the rest."""
+    return max(14, *(len(r["label"]) for r in rows))
+
+
 def print_scores(report: dict, path: Path) -> None:
     """``--no-latency``: the points' scores alone, in their own file, so a full frontier's is kept."""
     path.write_text(json.dumps(report, indent=2))
     print(f"\nPush-T keypoints, {report['episodes']} episodes x seeds {report['eval_seeds']}; no latency")
     print_training(report)
-    width = max(14, *(len(r["label"]) for r in report["points"]))
+    width = label_width(report["points"])
     print(f"{'point':<{width}} {'avg_max_reward':>15} {'pc_success':>11} {'pc_near_miss':>13} "
           f"{'pc_far_miss':>12} {'reward / success per seed':>30}")
     for r in report["points"]:
@@ -206,12 +211,13 @@ def main() -> None:
     print(f"\nPush-T keypoints, {args.episodes} episodes x seeds {args.eval_seeds}; latency per control "
           f"step, "
           f"batch 1, {args.threads} threads, {args.calls} calls each")
-    print(f"{'point':<14} {'avg_max_reward':>15} {'pc_success':>11} {'pc_near_miss':>13} {'pc_far_miss':>12} "
-          f"{'p50 ms':>9} {'p99 ms':>9} {'p99 / RDP S=1':>14}")
     print_training(report)
+    width = label_width(rows)
+    print(f"{'point':<{width}} {'avg_max_reward':>15} {'pc_success':>11} {'pc_near_miss':>13} "
+          f"{'pc_far_miss':>12} {'p50 ms':>9} {'p99 ms':>9} {'p99 / RDP S=1':>14}")
     for r in rows:
         ratio = r["p99_ms"] / rdp1["p99_ms"] if rdp1 else float("nan")
-        print(f"{r['label']:<14} {r['avg_max_reward']:>15.3f} {r['pc_success']:>10.1f}% "
+        print(f"{r['label']:<{width}} {r['avg_max_reward']:>15.3f} {r['pc_success']:>10.1f}% "
               f"{r['pc_near_miss']:>12.1f}% {r['pc_far_miss']:>11.1f}% {r['p50_ms']:>9.2f} "
               f"{r['p99_ms']:>9.2f} {ratio:>13.1f}x")
     print(MISS_LEGEND)
